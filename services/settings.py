@@ -1,0 +1,378 @@
+"""Typed, validated, frozen settings of one run: the scenario.
+
+The scenario file (TOML) is the single source of a run's parameters. This module turns
+its parsed dict into one frozen object, ``Scenario``, validating every key once (type,
+range, allowed values); every service receives the same object (the orchestrator sends
+the resolved dict over the bus and each service rebuilds it with ``Scenario.from_dict``).
+
+Every field carries its unit in its name and a one-line doc in its metadata; the
+documentation of the file format (docs/scenarios.md) lists the same keys, and a test
+checks that the two agree.
+
+Defaults are the paper's values (../shared/MODEL.md); where MODEL.md records an
+interpretation decision, the doc string says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ScenarioError(ValueError):
+    """A scenario value that is unknown, of the wrong type or out of range.
+
+    ``key`` is the dotted key path (``buffer.psi_Mbps``), ``value`` the offending value
+    and ``allowed`` a human description of what would be accepted.
+    """
+
+    def __init__(self, key: str, value: Any, allowed: str, source: str | None = None):
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        self.source = source
+        super().__init__(self._text())
+
+    def _text(self) -> str:
+        where = f"{self.source}: " if self.source else ""
+        return f"{where}key '{self.key}' = {self.value!r}: {self.allowed}"
+
+    def with_source(self, source: str) -> "ScenarioError":
+        return ScenarioError(self.key, self.value, self.allowed, source)
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+       lo_open: bool = False, choices: tuple | None = None, length: int | None = None):
+    """A dataclass field with its validation rule and documentation attached."""
+    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices,
+            "length": length}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for sequence defaults (settings are frozen)")
+    return field(default=default, metadata=meta)
+
+
+def _required(doc: str, *, length: int | None = None, lo=None, hi=None):
+    return field(metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": False,
+                           "choices": None, "length": length, "required": True})
+
+
+# ----------------------------------------------------------------------------- sections
+
+@dataclass(frozen=True, kw_only=True)
+class RobotSettings:
+    """Unicycle robot (Pioneer 3-DX): z = [x, y, theta], u = [v, omega]."""
+    start: tuple[float, float, float] = _required(
+        "start pose [x_m, y_m, theta_rad]", length=3)
+    goal: tuple[float, float] = _required("goal position [x_m, y_m]", length=2)
+    goal_tolerance_m: float = _f(0.15, "the mission ends when the robot is this close to the goal",
+                                 lo=0.01, hi=2.0)
+    v_min_mps: float = _f(-0.5, "lower bound of the linear velocity v", lo=-5.0, hi=0.0)
+    v_max_mps: float = _f(1.5, "upper bound of the linear velocity v", lo=0.01, hi=5.0)
+    omega_max_radps: float = _f(0.5, "bound |omega| of the angular velocity", lo=0.01, hi=10.0)
+    accel_max_mps2: float = _f(1.0, "bound |dv/dt| between successive inputs", lo=0.01, hi=20.0)
+    alpha_max_radps2: float = _f(3.0, "bound |domega/dt| between successive inputs",
+                                 lo=0.01, hi=50.0)
+    mass_kg: float = _f(9.0, "mass m of the energy model", lo=0.1, hi=1000.0)
+    inertia_kgm2: float = _f(0.162, "moment of inertia I of the energy model", lo=0.0, hi=100.0)
+    friction_mu: float = _f(0.082, "rolling friction coefficient mu of the energy model",
+                            lo=0.0, hi=1.0)
+    half_axle_m: float = _f(0.185, "robot radius b of the energy model", lo=0.01, hi=2.0)
+    gravity_mps2: float = _f(9.81, "gravitational acceleration g", lo=0.1, hi=30.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BufferSettings:
+    """Onboard buffer: L+ = L + (psi - R) dt, 0 <= L <= L_max."""
+    initial_Mb: float = _f(400.0, "buffer length L0 at the start", lo=0.0, hi=1e6)
+    max_Mb: float = _f(700.0, "buffer capacity L_max; data arriving into a full buffer is lost",
+                       lo=1.0, hi=1e6)
+    psi_Mbps: float = _f(500.0, "incoming sensor data rate psi", lo=0.0, hi=1e5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BaseStationSettings:
+    position: tuple[float, float] = _f((0.0, 0.0), "base station position [x_m, y_m]", length=2)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObstacleSettings:
+    """A circle moving linearly, with Gaussian white noise added to its position each step.
+
+    Decision (MODEL.md leaves the form open): the noise is process noise, p_{k+1} = p_k +
+    v dt + w_k with w_k ~ N(0, noise_std_m^2 I), so deviations from the nominal line
+    accumulate, as for a person who drifts.
+    """
+    position: tuple[float, float] = _required("initial centre [x_m, y_m]", length=2)
+    velocity: tuple[float, float] = _f((0.0, 0.0), "nominal velocity [vx_mps, vy_mps]", length=2)
+    radius_m: float = _f(0.25, "blocking radius: the link is NLOS when the segment robot-BS "
+                               "crosses this disc", lo=0.0, hi=5.0)
+    noise_std_m: float = _f(0.01, "std of the per-step position noise", lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ChannelSettings:
+    """28 GHz link: slope-intercept path loss, Rician fading, MQAM power (MODEL.md)."""
+    kind: str = _f("model", "channel source", choices=("model",))
+    power_policy: str = _f("report", "'report': send the commanded rate and count the power "
+                                     "above p_max_W as a violation (the paper's convention); "
+                                     "'clip': send at most R_max_P(gamma)",
+                           choices=("report", "clip"))
+    bandwidth_MHz: float = _f(100.0, "bandwidth B", lo=0.001, hi=1e5, lo_open=True)
+    noise_dBm: float = _f(-85.0, "receiver noise power sigma^2 (CNR decision of MODEL.md)",
+                          lo=-200.0, hi=100.0)
+    p_ber: float = _f(1e-6, "target bit error rate of the MQAM power model",
+                      lo=1e-15, hi=0.19)
+    p_max_W: float = _f(1.0, "maximum transmit power P_max", lo=1e-9, hi=1e6)
+    rate_max_Mbps: float = _f(1200.0, "hardware rate limit R_max_HW", lo=0.0, hi=1e6)
+    rate_accel_max_Mbps2: float = _f(1000.0, "bound |dR/dt| between successive inputs "
+                                             "(Mb/s per s)", lo=1.0, hi=1e7)
+    min_distance_m: float = _f(0.1, "distance clamp before log10(d)", lo=1e-6, hi=10.0)
+    los_C_dB: float = _f(0.0, "LOS intercept C_PL", lo=-200.0, hi=200.0)
+    los_eta: float = _f(2.5, "LOS path-loss exponent eta", lo=0.0, hi=20.0)
+    los_K_dB: float = _f(12.0, "LOS Rician factor K", lo=-50.0, hi=50.0)
+    nlos_C_dB: float = _f(-25.0, "NLOS intercept C_PL", lo=-200.0, hi=200.0)
+    nlos_eta: float = _f(5.76, "NLOS path-loss exponent eta", lo=0.0, hi=20.0)
+    nlos_K_dB: float = _f(7.0, "NLOS Rician factor K", lo=-50.0, hi=50.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerSettings:
+    """NMPC of Sec. IV-A with the paper's weights (MODEL.md)."""
+    method: str = _f("proposed", "'proposed' (R free), 'motion_baseline' (no communication "
+                                 "terms, R = psi), 'comm_baseline' (full NMPC, R = psi)",
+                     choices=("proposed", "motion_baseline", "comm_baseline"))
+    horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
+    input_weights: tuple[float, float, float] = _f(
+        (0.5, 0.1, 0.0), "W = diag(v, omega, R) of the input cost l_u", length=3, lo=0.0)
+    input_rate_weights: tuple[float, float, float] = _f(
+        (0.1, 0.1, 0.0), "W_a = diag(v, omega, R) of the input-rate cost l_a", length=3, lo=0.0)
+    reference_weights: tuple[float, float] = _f(
+        (0.1, 0.1), "Q = diag(x, y) of the waypoint cost l_z", length=2, lo=0.0)
+    reference_terminal_weights: tuple[float, float] = _f(
+        (5.0, 5.0), "Q_N = diag(x, y) of the terminal waypoint cost", length=2, lo=0.0)
+    goal_weights: tuple[float, float] = _f(
+        (0.1, 0.1), "Q_g = diag(x, y) of the goal cost l_g", length=2, lo=0.0)
+    goal_terminal_weights: tuple[float, float] = _f(
+        (5.0, 5.0), "Q_gN = diag(x, y) of the terminal goal cost", length=2, lo=0.0)
+    power_weight: float = _f(10.0, "delta, weight of the predicted transmit power P_T (W)",
+                             lo=0.0, hi=1e6)
+    reference_speed_mps: float = _f(0.8, "speed at which the reference waypoints advance "
+                                         "along the straight start-goal path", lo=0.01, hi=5.0)
+    los_sharpness_per_m: float = _f(20.0, "slope of the smooth LOS indicator (sigmoid of the "
+                                          "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
+    blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "
+                                        "prediction", lo=0.0, hi=2.0)
+    slack_weight: float = _f(1e4, "penalty on the slacks of the soft buffer, collision and "
+                                  "power constraints", lo=0.0, hi=1e12)
+    max_iterations: int = _f(100, "solver iteration limit per step", lo=1, hi=10000)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetySettings:
+    """CBF-QP safety filter (Sec. IV-C)."""
+    enabled: bool = _f(True, "false bypasses the filter (the nominal command is applied)")
+    r_safe_m: float = _f(0.35, "safety radius: h = |p - p_o|^2 - r_safe^2", lo=0.0, hi=10.0)
+    alpha1: float = _f(2.0, "gain of the class-K function alpha_1(h) = alpha1 h", lo=0.0,
+                       hi=1e4, lo_open=True)
+    alpha2: float = _f(2.0, "gain of the class-K function alpha_2(h) = alpha2 h", lo=0.0,
+                       hi=1e4, lo_open=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class OrchestratorSettings:
+    step_timeout_s: float = _f(30.0, "a service that has not answered a step within this "
+                                     "wall-clock time ends the run", lo=0.01, hi=3600.0)
+    startup_timeout_s: float = _f(120.0, "time allowed for all services to become ready",
+                                  lo=0.1, hi=3600.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    name: str = _required("scenario name (used in summaries)")
+    dt_s: float = _f(0.1, "lockstep period Delta t", lo=0.001, hi=10.0)
+    max_duration_s: float = _f(60.0, "the run stops here if the goal is not reached",
+                               lo=0.001, hi=1e5)
+    seed: int = _f(1, "seed of every random stream (obstacle noise, fading)", lo=0, hi=2**63 - 1)
+    workspace: tuple[float, float, float, float] = _f(
+        (0.0, 10.0, 0.0, 10.0), "[x_min, x_max, y_min, y_max] of the area the robot must stay in",
+        length=4)
+    robot: RobotSettings = _required("robot section")
+    buffer: BufferSettings = field(default_factory=BufferSettings, metadata={"doc": "buffer"})
+    base_station: BaseStationSettings = field(default_factory=BaseStationSettings,
+                                              metadata={"doc": "base station"})
+    obstacles: tuple[ObstacleSettings, ...] = field(default=(), metadata={"doc": "obstacles"})
+    planner: PlannerSettings = field(default_factory=PlannerSettings, metadata={"doc": "planner"})
+    safety: SafetySettings = field(default_factory=SafetySettings, metadata={"doc": "safety"})
+    channel: ChannelSettings = field(default_factory=ChannelSettings, metadata={"doc": "channel"})
+    orchestrator: OrchestratorSettings = field(default_factory=OrchestratorSettings,
+                                               metadata={"doc": "orchestrator"})
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dict(cls, data: dict) -> "Scenario":
+        """Validate a parsed scenario (TOML dict) and build the frozen settings.
+
+        Raises ScenarioError naming the first bad key.
+        """
+        scenario = _build(cls, data, "")
+        scenario._check_consistency()
+        return scenario
+
+    def to_dict(self) -> dict:
+        """Plain dict (TOML/msgpack friendly: tuples become lists)."""
+        return _to_plain(dataclasses.asdict(self))
+
+    def replace(self, **changes) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.max_duration_s / self.dt_s))
+
+    def _check_consistency(self) -> None:
+        x_min, x_max, y_min, y_max = self.workspace
+        if not (x_min < x_max and y_min < y_max):
+            raise ScenarioError("workspace", list(self.workspace),
+                                "need x_min < x_max and y_min < y_max")
+        for key, (x, y) in (("robot.start", self.robot.start[:2]), ("robot.goal", self.robot.goal)):
+            if not (x_min <= x <= x_max and y_min <= y <= y_max):
+                raise ScenarioError(key, [x, y], f"must lie inside the workspace {list(self.workspace)}")
+        if self.buffer.initial_Mb > self.buffer.max_Mb:
+            raise ScenarioError("buffer.initial_Mb", self.buffer.initial_Mb,
+                                f"must not exceed buffer.max_Mb = {self.buffer.max_Mb}")
+        if self.robot.v_min_mps >= self.robot.v_max_mps:
+            raise ScenarioError("robot.v_min_mps", self.robot.v_min_mps,
+                                f"must be below robot.v_max_mps = {self.robot.v_max_mps}")
+        if self.planner.method != "proposed" and self.buffer.psi_Mbps > self.channel.rate_max_Mbps:
+            raise ScenarioError("buffer.psi_Mbps", self.buffer.psi_Mbps,
+                                "the baselines send at R = psi: psi must not exceed "
+                                f"channel.rate_max_Mbps = {self.channel.rate_max_Mbps}")
+
+
+# ----------------------------------------------------------------------------- machinery
+
+def _type_name(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return "array of tables"
+        return f"array of {len(args)} numbers"
+    return {float: "number", int: "integer", bool: "boolean", str: "string"}.get(tp, str(tp))
+
+
+def _build(cls, data: Any, prefix: str):
+    if not isinstance(data, dict):
+        raise ScenarioError(prefix.rstrip(".") or "<top>", data, "must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = prefix + unknown[0]
+        raise ScenarioError(key, data[unknown[0]],
+                            f"unknown key; allowed keys here: {', '.join(sorted(fields))}")
+    kwargs = {}
+    for name, f in fields.items():
+        key = prefix + name
+        if name not in data:
+            if f.metadata.get("required"):
+                raise ScenarioError(key, None, f"required ({f.metadata['doc']})")
+            continue
+        kwargs[name] = _convert(hints[name], data[name], key, f.metadata)
+    return cls(**kwargs)
+
+
+def _convert(tp, value, key: str, meta):
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, key + ".")
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:  # array of tables
+            if not isinstance(value, list):
+                raise ScenarioError(key, value, "must be an array of tables ([[...]])")
+            return tuple(_build(args[0], item, f"{key}[{i}].") for i, item in enumerate(value))
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise ScenarioError(key, value, f"must be an array of {len(args)} numbers")
+        return tuple(_scalar(a, v, key, meta) for a, v in zip(args, value))
+    if isinstance(tp, types.UnionType):
+        tp = typing.get_args(tp)[0]
+    return _scalar(tp, value, key, meta)
+
+
+def _scalar(tp, value, key: str, meta):
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(key, value, "must be true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(key, value, "must be a string" + _choices(meta))
+        if meta.get("choices") and value not in meta["choices"]:
+            raise ScenarioError(key, value, "allowed values:" + _choices(meta)[1:])
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ScenarioError(key, value, "must be an integer" + _range(meta))
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(key, value, "must be a number" + _range(meta))
+        value = float(value)
+        if not math.isfinite(value):
+            raise ScenarioError(key, value, "must be a finite number" + _range(meta))
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
+        raise ScenarioError(key, value, "out of range:" + _range(meta))
+    if hi is not None and value > hi:
+        raise ScenarioError(key, value, "out of range:" + _range(meta))
+    return tp(value)
+
+
+def _choices(meta) -> str:
+    return f" one of {', '.join(repr(c) for c in meta['choices'])}" if meta.get("choices") else ""
+
+
+def _range(meta) -> str:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is None and hi is None:
+        return ""
+    left = "(" if meta.get("lo_open") else "["
+    return f" within {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+
+
+def _to_plain(obj):
+    if isinstance(obj, dict):
+        return {k: _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_plain(v) for v in obj]
+    return obj
+
+
+def iter_keys(cls=Scenario, prefix: str = ""):
+    """Yield (dotted_key, type_name, default, doc) for every key of the scenario format."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        key = prefix + f.name
+        if dataclasses.is_dataclass(tp):
+            yield from iter_keys(tp, key + ".")
+            continue
+        args = typing.get_args(tp)
+        if typing.get_origin(tp) is tuple and len(args) == 2 and args[1] is Ellipsis:
+            yield from iter_keys(args[0], key + "[].")
+            continue
+        if f.metadata.get("required"):
+            default = "required"
+        elif f.default is not dataclasses.MISSING:
+            default = f.default
+        else:
+            default = None
+        yield key, _type_name(tp), default, f.metadata.get("doc", "") + _range(f.metadata) + (
+            _choices(f.metadata) and ";" + _choices(f.metadata))
