@@ -1,0 +1,284 @@
+"""The lockstep orchestrator: start the services, drive the 100 ms cycle, record, stop.
+
+One step k, as a newcomer would follow it:
+
+1. The orchestrator publishes ``orchestrator/tick`` (k).
+2. world: applies step k-1's ``safety/command`` and ``channel/tx`` (k > 0) and publishes
+   ``world/state`` (k).
+3. channel: on the state, the link at the robot's true position -> ``channel/link`` (k).
+4. planner: on state + link, one NMPC solve -> ``planner/command`` + ``planner/stats``.
+5. safety: on state + planner command, the CBF-QP -> ``safety/command`` + ``safety/stats``.
+6. channel: on state + link + safety command, the rate actually sent and its power ->
+   ``channel/tx`` (k).
+7. The orchestrator has every message of step k: it writes them to MCAP in that order,
+   flushes, and either ticks k+1 or stops (goal reached, or max_duration_s).
+
+The orchestrator is the only clock; the services only react to messages of the step. The
+orchestrator's Zenoh session is the router the services connect to (loopback only).
+A service that does not deliver its messages of a step within ``step_timeout_s``, or
+whose liveliness token disappears, ends the run with an error naming it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import secrets
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import msgpack
+import zenoh
+
+from orchestrator import metrics
+from orchestrator.recorder import Recorder
+from services import protocol as p
+from services.runtime import zenoh_config
+from services.settings import Scenario
+
+
+class RunError(RuntimeError):
+    """The run could not complete; the message names the service and the step."""
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    out_dir: Path
+    trace_path: Path
+    messages: list[tuple[str, dict]]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def new_run_id(scenario: Scenario) -> str:
+    return f"{scenario.name}-{scenario.planner.method}-s{scenario.seed}-{secrets.token_hex(4)}"[:64]
+
+
+def _log_tail(path: Path, lines: int = 12) -> str:
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+class Lockstep:
+    def __init__(self, scenario: Scenario, scenario_text: str, out_dir: Path,
+                 run_id: str | None = None, port: int | None = None,
+                 progress: Callable[[int, dict], None] | None = None):
+        self.scenario = scenario
+        self.scenario_text = scenario_text
+        self.out_dir = Path(out_dir)
+        self.run_id = p.check_run_id(run_id or new_run_id(scenario))
+        self.port = port
+        self.progress = progress
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.rejected: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ processes
+    def _start_services(self, endpoint: str) -> None:
+        env = dict(os.environ)
+        # One solver thread per service: four processes share two cores, and the
+        # solvers' results must not depend on thread scheduling.
+        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        logs = self.out_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        for name in p.SERVICES:
+            log = open(logs / f"{name}.log", "wb")
+            self.procs[name] = subprocess.Popen(
+                [sys.executable, "-m", f"services.{name}", "--run-id", self.run_id,
+                 "--endpoint", endpoint,
+                 "--startup-timeout-s", str(self.scenario.orchestrator.startup_timeout_s)],
+                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
+            log.close()
+
+    def _dead_service(self) -> str | None:
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                return name
+        return None
+
+    def _died(self, name: str, step: int | None) -> RunError:
+        proc = self.procs.get(name)
+        code = proc.poll() if proc else None
+        when = "before the run started" if step is None else f"at step {step}"
+        tail = _log_tail(self.out_dir / "logs" / f"{name}.log")
+        return RunError(f"service '{name}' stopped {when}"
+                        + (f" (exit code {code})" if code is not None else "")
+                        + (f"; last lines of logs/{name}.log:\n{tail}" if tail else ""))
+
+    def _stop_services(self, session: zenoh.Session | None) -> None:
+        if session is not None:
+            try:
+                session.put(p.key(self.run_id, p.SHUTDOWN),
+                            p.encode(p.make(p.SHUTDOWN, 0, 0.0, {"reason": "run ended"})))
+            except Exception:  # noqa: BLE001 - shutting down regardless
+                pass
+        deadline = time.monotonic() + 3.0
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> RunResult:
+        sc = self.scenario
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        port = self.port or free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        inbox: queue.Queue = queue.Queue()
+        session = recorder = None
+        messages: list[tuple[str, dict]] = []
+        trace_path = self.out_dir / "trace.mcap"
+        try:
+            session = zenoh.open(zenoh_config("router", listen=[endpoint]))
+            config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
+            config_key = p.config_key(self.run_id)
+            queryable = session.declare_queryable(
+                config_key, lambda q: q.reply(config_key, config_payload))
+            subscriber = session.declare_subscriber(
+                p.run_keys(self.run_id),
+                lambda s: inbox.put(("msg", str(s.key_expr), s.payload.to_bytes())))
+            liveliness = session.liveliness().declare_subscriber(
+                p.liveliness_prefix(self.run_id),
+                lambda s: inbox.put(("alive", p.service_of_liveliness(self.run_id, str(s.key_expr)),
+                                     s.kind == zenoh.SampleKind.PUT)),
+                history=True)
+            self._start_services(endpoint)
+            self._wait_ready(inbox)
+            recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
+                                {"endpoint": endpoint, "command": " ".join(sys.argv)})
+            for step in range(sc.max_steps + 1):
+                produced = self._step(session, inbox, step)
+                for topic in p.CYCLE_ORDER:
+                    recorder.write(topic, produced[topic])
+                    messages.append((topic, produced[topic]))
+                recorder.write(p.ORCHESTRATOR_STATS, produced[p.ORCHESTRATOR_STATS])
+                recorder.flush()
+                if self.progress:
+                    self.progress(step, produced)
+                if metrics.at_goal(sc, produced[p.WORLD_STATE]):
+                    break
+            del queryable, subscriber, liveliness
+        finally:
+            self._stop_services(session)
+            if recorder is not None:
+                recorder.close()
+            if session is not None:
+                session.close()
+        summary = metrics.summarize(sc, messages)
+        summary["run_id"] = self.run_id
+        summary["rejected_messages"] = dict(self.rejected)
+        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return RunResult(summary, self.out_dir, trace_path, messages)
+
+    def _wait_ready(self, inbox: queue.Queue) -> None:
+        deadline = time.monotonic() + self.scenario.orchestrator.startup_timeout_s
+        ready: set[str] = set()
+        while ready != set(p.SERVICES):
+            dead = self._dead_service()
+            if dead:
+                raise self._died(dead, None)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                missing = ", ".join(sorted(set(p.SERVICES) - ready))
+                raise RunError(f"service(s) {missing} not ready within "
+                               f"{self.scenario.orchestrator.startup_timeout_s:.0f} s "
+                               f"(see {self.out_dir / 'logs'})")
+            try:
+                kind, *rest = inbox.get(timeout=min(remaining, 0.2))
+            except queue.Empty:
+                continue
+            if kind == "alive":
+                name, present = rest
+                (ready.add if present else ready.discard)(name)
+
+    def _step(self, session: zenoh.Session, inbox: queue.Queue, step: int) -> dict[str, dict]:
+        sc = self.scenario
+        t0 = time.perf_counter()
+        t_s = step * sc.dt_s
+        session.put(p.key(self.run_id, p.TICK), p.encode(p.make(p.TICK, step, t_s, {})),
+                    encoding=zenoh.Encoding(p.ENCODING))
+        pending = {p.TICK, *p.PRODUCER}
+        produced: dict[str, dict] = {}
+        deadline = t0 + sc.orchestrator.step_timeout_s
+        while pending:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
+                raise RunError(f"service(s) {', '.join(late)} did not answer step {step} within "
+                               f"{sc.orchestrator.step_timeout_s:g} s (missing: "
+                               f"{', '.join(sorted(pending))})")
+            try:
+                kind, *rest = inbox.get(timeout=min(remaining, 0.2))
+            except queue.Empty:
+                dead = self._dead_service()
+                if dead:
+                    raise self._died(dead, step) from None
+                continue
+            if kind == "alive":
+                name, present = rest
+                if not present:
+                    raise self._died(name, step)
+                continue
+            keyexpr, payload = rest
+            topic = p.topic_of(self.run_id, keyexpr)
+            if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS):
+                continue
+            try:
+                message = p.decode(topic, payload)
+            except p.ProtocolError:
+                self.rejected[topic] = self.rejected.get(topic, 0) + 1
+                continue
+            if message["step"] != step or topic in produced:
+                self.rejected[topic] = self.rejected.get(topic, 0) + 1
+                continue
+            produced[topic] = message
+            pending.discard(topic)
+        cycle_ms = (time.perf_counter() - t0) * 1e3
+        compute_ms = produced[p.PLANNER_STATS]["solve_ms"] + produced[p.SAFETY_STATS]["qp_ms"]
+        stats = p.make(p.ORCHESTRATOR_STATS, step, t_s, {
+            "cycle_ms": cycle_ms, "wait_ms": max(0.0, cycle_ms - compute_ms)})
+        # Published for live viewers; recorded from here (its echo is ignored above).
+        session.put(p.key(self.run_id, p.ORCHESTRATOR_STATS), p.encode(stats),
+                    encoding=zenoh.Encoding(p.ENCODING))
+        produced[p.ORCHESTRATOR_STATS] = stats
+        return produced
+
+
+def format_progress(scenario: Scenario) -> Callable[[int, dict], None]:
+    """A one-line progress display on stderr (overwritten in place on a terminal)."""
+    tty = sys.stderr.isatty()
+    total = scenario.max_steps
+    gx, gy = scenario.robot.goal
+
+    def show(step: int, produced: dict) -> None:
+        r = produced[p.WORLD_STATE]["robot"]
+        dist = math.hypot(r["x_m"] - gx, r["y_m"] - gy)
+        line = (f"step {step:4d}/{total}  t = {step * scenario.dt_s:5.1f} s  "
+                f"{dist:5.2f} m to goal  buffer {produced[p.WORLD_STATE]['buffer_Mb']:5.0f} Mb")
+        if tty:
+            print("\r" + line, end="", file=sys.stderr, flush=True)
+        elif step % 50 == 0:
+            print(line, file=sys.stderr, flush=True)
+
+    return show

@@ -1,0 +1,120 @@
+"""MCAP recording of a run: one channel per key, log_time = simulated time.
+
+Messages travel as msgpack on the bus; in the MCAP file each one is stored as JSON with a
+JSON Schema derived from the protocol's schema, which Foxglove and the ``mcap`` Python
+reader both read without a custom decoder (msgpack is not an MCAP well-known encoding).
+The conversion is lossless for our messages (numbers, booleans, strings, lists, maps).
+
+The scenario (the file as written, and the resolved settings) and the package versions
+are MCAP metadata records. The writer flushes a chunk after every step, so a crash loses
+at most the step in progress.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Iterator
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from services import protocol as p
+
+PACKAGES = ("mmwave-cosim", "eclipse-zenoh", "casadi", "clarabel", "numpy", "msgpack", "mcap")
+
+
+def _json_schema(spec) -> dict:
+    if isinstance(spec, p.Num):
+        return {"type": "number"}
+    if isinstance(spec, p.Int):
+        return {"type": "integer"}
+    if isinstance(spec, p.Bool):
+        return {"type": "boolean"}
+    if isinstance(spec, p.Str):
+        return {"type": "string"}
+    if isinstance(spec, p.Obj):
+        return _object_schema(spec.fields)
+    if isinstance(spec, p.List):
+        return {"type": "array", "items": _json_schema(spec.item)}
+    if isinstance(spec, p.Tuple):
+        return {"type": "array", "items": [_json_schema(s) for s in spec.items]}
+    raise TypeError(spec)
+
+
+def _object_schema(fields: dict) -> dict:
+    return {"type": "object", "properties": {k: _json_schema(v) for k, v in fields.items()},
+            "required": list(fields)}
+
+
+def topic_schema(topic: str) -> dict:
+    return {"title": topic, **_object_schema({**p.HEADER, **p.SCHEMAS[topic]})}
+
+
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+class Recorder:
+    def __init__(self, path: Path, run_id: str, scenario_text: str, scenario_resolved: dict,
+                 extra_metadata: dict[str, str] | None = None):
+        self.path = Path(path)
+        self.run_id = run_id
+        self._file = open(self.path, "wb")
+        # Chunks stay small (we flush every step anyway); zstd keeps the file compact.
+        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="mmwave-cosim")
+        self._channels: dict[str, int] = {}
+        self._sequence = 0
+        self.count = 0
+        self._writer.add_metadata("scenario", {"toml": scenario_text,
+                                               "resolved_json": json.dumps(scenario_resolved)})
+        self._writer.add_metadata("versions", {**package_versions(),
+                                               "protocol": str(p.PROTOCOL_VERSION)})
+        self._writer.add_metadata("run", {"run_id": run_id, **(extra_metadata or {})})
+        self._closed = False
+
+    def _channel(self, topic: str) -> int:
+        if topic not in self._channels:
+            schema_id = self._writer.register_schema(
+                name=topic, encoding="jsonschema", data=json.dumps(topic_schema(topic)).encode())
+            self._channels[topic] = self._writer.register_channel(
+                topic=p.key(self.run_id, topic), message_encoding="json", schema_id=schema_id)
+        return self._channels[topic]
+
+    def write(self, topic: str, message: dict) -> None:
+        log_time = int(round(message["t_s"] * 1e9))
+        self._sequence += 1
+        self._writer.add_message(self._channel(topic), log_time=log_time,
+                                 data=json.dumps(message).encode(), publish_time=log_time,
+                                 sequence=self._sequence)
+        self.count += 1
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
+
+
+def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tuple[str, int, dict]]:
+    """(key, log_time_ns, message) for every message of a recorded run, in file order."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
+            yield channel.topic, message.log_time, json.loads(message.data)
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    with open(path, "rb") as f:
+        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}

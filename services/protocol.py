@@ -1,0 +1,299 @@
+"""The wire protocol: key expressions, message schemas, version, encode/decode.
+
+This is the only module that spells a key string. Every message is a msgpack map with a
+header and a body:
+
+    header:  v (PROTOCOL_VERSION), step (int >= 0), t_s (simulated time, s)
+    body:    the fields of its topic's schema (below), units in every name
+
+Keys live under ``cosim/<run_id>/``; a topic is the rest of the key (``world/state``).
+Only topics ending in ``/stats`` carry wall-clock figures, so every other message is
+deterministic for a given scenario and seed. ``decode`` rejects (ProtocolError) anything
+that is not msgpack, misses or adds a field, has a wrong type, NaN/inf, an out-of-range
+value or another protocol version; callers count the rejection and never apply it.
+
+One step k of the lockstep cycle, in order (docs/protocol.md):
+
+    orchestrator/tick -> world/state -> channel/link -> planner/command (+ planner/stats)
+      -> safety/command (+ safety/stats) -> channel/tx
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from services.types import Command, Obstacle, Observation, Pose
+
+PROTOCOL_VERSION = 1
+ROOT = "cosim"
+
+# ----------------------------------------------------------------------------- topics
+TICK = "orchestrator/tick"
+SHUTDOWN = "orchestrator/shutdown"
+ORCHESTRATOR_STATS = "orchestrator/stats"
+WORLD_STATE = "world/state"
+CHANNEL_LINK = "channel/link"
+PLANNER_COMMAND = "planner/command"
+PLANNER_STATS = "planner/stats"
+SAFETY_COMMAND = "safety/command"
+SAFETY_STATS = "safety/stats"
+CHANNEL_TX = "channel/tx"
+
+#: The order in which one step's messages are produced (each waits on the one before).
+CYCLE_ORDER = (TICK, WORLD_STATE, CHANNEL_LINK, PLANNER_COMMAND, PLANNER_STATS,
+               SAFETY_COMMAND, SAFETY_STATS, CHANNEL_TX)
+
+SERVICES = ("world", "channel", "planner", "safety")
+
+#: Who publishes what in every step (the orchestrator waits for all of these).
+PRODUCER = {WORLD_STATE: "world", CHANNEL_LINK: "channel", PLANNER_COMMAND: "planner",
+            PLANNER_STATS: "planner", SAFETY_COMMAND: "safety", SAFETY_STATS: "safety",
+            CHANNEL_TX: "channel"}
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class ProtocolError(ValueError):
+    """A message that must not be applied."""
+
+
+def check_run_id(run_id: str) -> str:
+    if not isinstance(run_id, str) or not _RUN_ID.match(run_id):
+        raise ProtocolError(f"run id {run_id!r}: use 1-64 letters, digits, '_' or '-'")
+    return run_id
+
+
+def key(run_id: str, topic: str) -> str:
+    return f"{ROOT}/{check_run_id(run_id)}/{topic}"
+
+
+def run_keys(run_id: str) -> str:
+    """Key expression matching every message of a run (what the recorder subscribes to)."""
+    return f"{ROOT}/{check_run_id(run_id)}/**"
+
+
+def config_key(run_id: str) -> str:
+    """Queryable on which the orchestrator serves the run's resolved scenario."""
+    return key(run_id, "orchestrator/config")
+
+
+def liveliness_key(run_id: str, service: str) -> str:
+    return key(run_id, f"alive/{service}")
+
+
+def liveliness_prefix(run_id: str) -> str:
+    return key(run_id, "alive/*")
+
+
+def service_of_liveliness(run_id: str, keyexpr: str) -> str:
+    return topic_of(run_id, keyexpr).removeprefix("alive/")
+
+
+def topic_of(run_id: str, keyexpr: str) -> str:
+    prefix = f"{ROOT}/{run_id}/"
+    if not keyexpr.startswith(prefix):
+        raise ProtocolError(f"key {keyexpr!r} is not in run {run_id!r}")
+    return keyexpr[len(prefix):]
+
+
+def is_stats(topic: str) -> bool:
+    return topic.endswith("/stats")
+
+
+# ----------------------------------------------------------------------------- schemas
+
+@dataclass(frozen=True)
+class Num:
+    lo: float = -math.inf
+    hi: float = math.inf
+
+
+@dataclass(frozen=True)
+class Int:
+    lo: int = 0
+    hi: int = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Bool:
+    pass
+
+
+@dataclass(frozen=True)
+class Str:
+    max_len: int = 200
+
+
+@dataclass(frozen=True)
+class Obj:
+    fields: dict
+
+
+@dataclass(frozen=True)
+class List:
+    item: Any
+    max_len: int = 10_000
+
+
+@dataclass(frozen=True)
+class Tuple:
+    items: tuple
+
+
+XY = Tuple((Num(-1e6, 1e6), Num(-1e6, 1e6)))
+COORD = Num(-1e6, 1e6)
+RATE = Num(0.0, 1e7)
+
+COMMAND_FIELDS = {"v_mps": Num(-100.0, 100.0), "omega_radps": Num(-100.0, 100.0),
+                  "rate_Mbps": RATE}
+
+SCHEMAS: dict[str, dict] = {
+    TICK: {},
+    SHUTDOWN: {"reason": Str()},
+    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0)},
+    WORLD_STATE: {
+        "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-1e6, 1e6)}),
+        "buffer_Mb": Num(0.0, 1e9),
+        "lost_Mb": Num(0.0, 1e12),
+        "sent_Mb": Num(0.0, 1e12),
+        "last_command": Obj(COMMAND_FIELDS),
+        "obstacles": List(Obj({"id": Int(0, 10_000), "x_m": COORD, "y_m": COORD,
+                               "vx_mps": Num(-100.0, 100.0), "vy_mps": Num(-100.0, 100.0),
+                               "radius_m": Num(0.0, 100.0)}), max_len=1000),
+    },
+    CHANNEL_LINK: {"los": Bool(), "distance_m": Num(0.0, 1e7), "path_gain_dB": Num(-1e4, 1e4),
+                   "fading_dB": Num(-1e4, 1e4), "cnr_dB": Num(-1e4, 1e4)},
+    PLANNER_COMMAND: {**COMMAND_FIELDS, "plan": List(XY, max_len=1001),
+                      "plan_rate_Mbps": List(RATE, max_len=1000),
+                      "plan_buffer_Mb": List(Num(-1e9, 1e9), max_len=1001),
+                      "solver_ok": Bool()},
+    PLANNER_STATS: {"solve_ms": Num(0.0), "iterations": Int(0, 10**9), "status": Str()},
+    SAFETY_COMMAND: {**COMMAND_FIELDS, "intervened": Bool(), "feasible": Bool(),
+                     "min_barrier_m2": Num(-1e12, 1e12)},
+    SAFETY_STATS: {"qp_ms": Num(0.0), "status": Str()},
+    CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0),
+                 "power_violation": Bool(), "rate_max_power_Mbps": Num(0.0)},
+}
+
+HEADER = {"v": Int(0, 2**31), "step": Int(0, 10**9), "t_s": Num(0.0, 1e9)}
+
+
+def _check(spec, value, path: str) -> None:
+    if isinstance(spec, Num):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProtocolError(f"{path}: expected a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise ProtocolError(f"{path}: {value} is not finite")
+        if not spec.lo <= value <= spec.hi:
+            raise ProtocolError(f"{path}: {value} outside [{spec.lo}, {spec.hi}]")
+    elif isinstance(spec, Int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProtocolError(f"{path}: expected an integer, got {type(value).__name__}")
+        if not spec.lo <= value <= spec.hi:
+            raise ProtocolError(f"{path}: {value} outside [{spec.lo}, {spec.hi}]")
+    elif isinstance(spec, Bool):
+        if not isinstance(value, bool):
+            raise ProtocolError(f"{path}: expected a boolean, got {type(value).__name__}")
+    elif isinstance(spec, Str):
+        if not isinstance(value, str) or len(value) > spec.max_len:
+            raise ProtocolError(f"{path}: expected a string of at most {spec.max_len} characters")
+    elif isinstance(spec, Obj):
+        _check_fields(spec.fields, value, path)
+    elif isinstance(spec, List):
+        if not isinstance(value, (list, tuple)) or len(value) > spec.max_len:
+            raise ProtocolError(f"{path}: expected a list of at most {spec.max_len} items")
+        for i, item in enumerate(value):
+            _check(spec.item, item, f"{path}[{i}]")
+    elif isinstance(spec, Tuple):
+        if not isinstance(value, (list, tuple)) or len(value) != len(spec.items):
+            raise ProtocolError(f"{path}: expected a list of {len(spec.items)} items")
+        for i, (s, item) in enumerate(zip(spec.items, value)):
+            _check(s, item, f"{path}[{i}]")
+    else:  # pragma: no cover - a schema bug, not bad input
+        raise TypeError(f"unknown spec {spec!r}")
+
+
+def _check_fields(fields: dict, value, path: str) -> None:
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{path or 'message'}: expected a map, got {type(value).__name__}")
+    missing = [k for k in fields if k not in value]
+    if missing:
+        raise ProtocolError(f"{path or 'message'}: missing field(s) {', '.join(missing)}")
+    extra = [str(k) for k in value if k not in fields]
+    if extra:
+        raise ProtocolError(f"{path or 'message'}: unknown field(s) {', '.join(extra)}")
+    for name, spec in fields.items():
+        _check(spec, value[name], f"{path}.{name}" if path else name)
+
+
+def validate(topic: str, message: dict) -> dict:
+    if topic not in SCHEMAS:
+        raise ProtocolError(f"unknown topic {topic!r}")
+    _check_fields({**HEADER, **SCHEMAS[topic]}, message, "")
+    if message["v"] != PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {message['v']}, expected {PROTOCOL_VERSION}")
+    return message
+
+
+def make(topic: str, step: int, t_s: float, body: dict) -> dict:
+    """Header + body, validated (a service that builds a bad message fails loudly)."""
+    return validate(topic, {"v": PROTOCOL_VERSION, "step": step, "t_s": t_s, **body})
+
+
+def encode(message: dict) -> bytes:
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def decode(topic: str, payload: bytes) -> dict:
+    try:
+        message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise ProtocolError(f"{topic}: not a msgpack message ({exc.__class__.__name__})") from None
+    try:
+        return validate(topic, message)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{topic}: {exc}") from None
+
+
+ENCODING = "application/msgpack"
+
+
+# ----------------------------------------------------------------------------- bodies <-> types
+# The cores never see messages; these are the only translations between the two.
+
+def command_body(c) -> dict:
+    return {"v_mps": float(c.v_mps), "omega_radps": float(c.omega_radps),
+            "rate_Mbps": float(c.rate_Mbps)}
+
+
+def command_of(body: dict):
+    return Command(v_mps=body["v_mps"], omega_radps=body["omega_radps"],
+                   rate_Mbps=body["rate_Mbps"])
+
+
+def world_state_body(state) -> dict:
+    p = state.pose
+    return {
+        "robot": {"x_m": p.x_m, "y_m": p.y_m, "theta_rad": p.theta_rad},
+        "buffer_Mb": state.buffer_Mb, "lost_Mb": state.lost_Mb, "sent_Mb": state.sent_Mb,
+        "last_command": command_body(state.last_command),
+        "obstacles": [{"id": o.id, "x_m": o.x_m, "y_m": o.y_m, "vx_mps": o.vx_mps,
+                       "vy_mps": o.vy_mps, "radius_m": o.radius_m} for o in state.obstacles],
+    }
+
+
+def observation_of(state_msg: dict):
+    """The Observation (services.types) that planner and safety filter see at a step."""
+    r = state_msg["robot"]
+    return Observation(
+        step=state_msg["step"], t_s=state_msg["t_s"],
+        pose=Pose(r["x_m"], r["y_m"], r["theta_rad"]), buffer_Mb=state_msg["buffer_Mb"],
+        last_command=command_of(state_msg["last_command"]),
+        obstacles=tuple(Obstacle(id=o["id"], x_m=o["x_m"], y_m=o["y_m"], vx_mps=o["vx_mps"],
+                                 vy_mps=o["vy_mps"], radius_m=o["radius_m"])
+                        for o in state_msg["obstacles"]))

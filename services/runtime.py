@@ -1,0 +1,125 @@
+"""The process adapter: serve one component over Zenoh.
+
+    cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
+
+1. Open a Zenoh session in client mode, connected to the orchestrator's endpoint (the
+   orchestrator's session is the router; no separately installed router, multicast
+   scouting off, nothing listens on other interfaces).
+2. Ask the orchestrator for the run's resolved scenario (a query on the config key),
+   build the component (the planner builds its NLP here, before the run starts).
+3. Subscribe to the component's input topics, then declare a liveliness token: the
+   orchestrator starts the run once every service's token is there.
+4. Serve: every sample is decoded and validated (services/protocol.py) on the main
+   thread; rejected ones are counted and never applied; ready reactions fire and their
+   outputs are published. Ends on the orchestrator's shutdown message, SIGTERM or SIGINT.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import sys
+import time
+from collections import Counter
+
+import msgpack
+import zenoh
+
+from services import protocol as p
+from services.component import Scheduler
+from services.registry import build_component
+from services.settings import Scenario
+
+_STOP = "__stop__"
+
+
+def zenoh_config(mode: str, listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps(listen or []))
+    config.insert_json5("connect/endpoints", json.dumps(connect or []))
+    # Loopback only: no multicast scouting, no gossip to peers we did not name, and no
+    # ~500 ms scouting wait when opening.
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/delay", "0")
+    return config
+
+
+def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Scenario:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(p.config_key(run_id), timeout=1.0):
+            if reply.ok is not None:
+                return Scenario.from_dict(msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False))
+        time.sleep(0.05)
+    raise TimeoutError(f"no scenario from the orchestrator on {p.config_key(run_id)} "
+                       f"within {timeout_s:.0f} s")
+
+
+def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0) -> int:
+    inbox: queue.Queue = queue.Queue()
+
+    def stop(_signum, _frame):
+        inbox.put((_STOP, b"signal"))
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        scenario = fetch_scenario(session, run_id, startup_timeout_s)
+        component = build_component(name, scenario)
+        scheduler = Scheduler(component)
+        subscribers = [
+            session.declare_subscriber(p.key(run_id, topic),
+                                       lambda s, topic=topic: inbox.put((topic, s.payload.to_bytes())))
+            for topic in sorted(component.reads)]
+        subscribers.append(session.declare_subscriber(
+            p.key(run_id, p.SHUTDOWN), lambda s: inbox.put((_STOP, b"shutdown"))))
+        encoding = zenoh.Encoding(p.ENCODING)
+        publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
+                      for topic in component.writes}
+        token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
+        rejected: Counter = Counter()
+        while True:
+            topic, payload = inbox.get()
+            if topic == _STOP:
+                break
+            try:
+                message = p.decode(topic, payload)
+            except p.ProtocolError as exc:
+                rejected[topic] += 1
+                print(f"{name}: rejected {exc}", file=sys.stderr, flush=True)
+                continue
+            for out_topic, out_message in scheduler.offer(topic, message):
+                publishers[out_topic].put(p.encode(out_message))
+        if rejected:
+            print(f"{name}: rejected messages per topic: {dict(rejected)}", file=sys.stderr)
+        token.undeclare()
+        for sub in subscribers:
+            sub.undeclare()
+        return 0
+    finally:
+        session.close()
+
+
+def main(name: str, argv: list[str] | None = None) -> int:
+    import argparse
+    parser = argparse.ArgumentParser(
+        prog=f"cosim service {name}",
+        description=f"Serve the {name} component of one run over Zenoh (normally started by "
+                    "`cosim run`; start it by hand to debug or to run it on another host).")
+    parser.add_argument("--run-id", required=True, help="the run's id (keys cosim/<run-id>/...)")
+    parser.add_argument("--endpoint", required=True,
+                        help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--startup-timeout-s", type=float, default=60.0,
+                        help="how long to wait for the orchestrator's scenario (default 60)")
+    args = parser.parse_args(argv)
+    try:
+        p.check_run_id(args.run_id)
+        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s)
+    except (TimeoutError, p.ProtocolError) as exc:
+        print(f"cosim service {name}: {exc}", file=sys.stderr)
+        return 1

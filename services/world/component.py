@@ -1,0 +1,34 @@
+"""World service: applies step k-1's filtered command and sent rate, publishes state_k.
+
+Reads:  orchestrator/tick (k), safety/command (k-1), channel/tx (k-1)
+Writes: world/state (k)
+"""
+
+from __future__ import annotations
+
+from services import protocol as p
+from services.component import Component, Reaction
+from services.settings import Scenario
+from services.world.core import WorldCore, WorldState
+
+
+class WorldComponent(Component):
+    name = "world"
+
+    def __init__(self, scenario: Scenario):
+        self.core = WorldCore(scenario)
+        self.state: WorldState | None = None
+        self.reactions = (Reaction("state", ((p.TICK, 0), (p.SAFETY_COMMAND, -1), (p.CHANNEL_TX, -1)),
+                                   (p.WORLD_STATE,), self.on_tick),)
+
+    def on_tick(self, step: int, inputs: dict) -> dict:
+        if step == 0:
+            self.state = self.core.initial_state()
+        else:
+            if self.state is None or self.state.step != step - 1:
+                raise RuntimeError(f"world: tick {step} does not follow state "
+                                   f"{None if self.state is None else self.state.step}")
+            command = p.command_of(inputs[p.SAFETY_COMMAND])
+            self.state = self.core.advance(self.state, command,
+                                           inputs[p.CHANNEL_TX]["rate_sent_Mbps"])
+        return {p.WORLD_STATE: p.world_state_body(self.state)}

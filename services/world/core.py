@@ -1,0 +1,81 @@
+"""The true world: robot kinematics, onboard buffer, moving obstacles (paper Sec. II).
+
+Equations, in the paper's symbols (dt = Delta t):
+
+    x_{k+1}     = x_k + v_k cos(theta_k) dt
+    y_{k+1}     = y_k + v_k sin(theta_k) dt
+    theta_{k+1} = theta_k + omega_k dt
+    L_{k+1}     = min(L_k + (psi - R_k) dt, L_max),   lost += max(L_k + (psi - R_k) dt - L_max, 0)
+    p^o_{k+1}   = p^o_k + v^o dt + w_k,   w_k ~ N(0, sigma_o^2 I)   (seeded, per obstacle)
+
+R_k here is the rate actually sent (channel/tx), which the channel already bounded by
+what the buffer holds, so L never goes below 0 (a tiny negative from rounding is clamped).
+The world owns the true state; the obstacles are published at their true positions
+(the paper assumes accurate measurement) with their nominal velocities.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from services import streams
+from services.settings import Scenario
+from services.types import Command, Obstacle, Pose
+
+
+@dataclass(frozen=True)
+class WorldState:
+    step: int
+    t_s: float
+    pose: Pose
+    buffer_Mb: float
+    lost_Mb: float            # cumulative data lost to overflow
+    sent_Mb: float            # cumulative data delivered to the base station
+    last_command: Command     # the command applied during the previous step
+    obstacles: tuple[Obstacle, ...]
+
+
+class WorldCore:
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+
+    def initial_state(self) -> WorldState:
+        sc = self.scenario
+        x, y, theta = sc.robot.start
+        obstacles = tuple(
+            Obstacle(id=i, x_m=o.position[0], y_m=o.position[1], vx_mps=o.velocity[0],
+                     vy_mps=o.velocity[1], radius_m=o.radius_m)
+            for i, o in enumerate(sc.obstacles))
+        # MODEL.md: start with the previous rate equal to psi (a 0 start overfills the
+        # buffer by itself at psi = 1000 Mbps under the 1 Gb/s^2 rate limit).
+        last = Command(v_mps=0.0, omega_radps=0.0, rate_Mbps=sc.buffer.psi_Mbps)
+        return WorldState(step=0, t_s=0.0, pose=Pose(x, y, theta), buffer_Mb=sc.buffer.initial_Mb,
+                          lost_Mb=0.0, sent_Mb=0.0, last_command=last, obstacles=obstacles)
+
+    def advance(self, state: WorldState, command: Command, rate_sent_Mbps: float) -> WorldState:
+        """Apply the filtered command and the sent rate for one dt."""
+        sc = self.scenario
+        dt = sc.dt_s
+        p = state.pose
+        pose = Pose(x_m=p.x_m + command.v_mps * math.cos(p.theta_rad) * dt,
+                    y_m=p.y_m + command.v_mps * math.sin(p.theta_rad) * dt,
+                    theta_rad=p.theta_rad + command.omega_radps * dt)
+        buffer = state.buffer_Mb + (sc.buffer.psi_Mbps - rate_sent_Mbps) * dt
+        lost = max(buffer - sc.buffer.max_Mb, 0.0)
+        buffer = min(max(buffer, 0.0), sc.buffer.max_Mb)
+        next_step = state.step + 1
+        return WorldState(
+            step=next_step, t_s=next_step * dt, pose=pose, buffer_Mb=buffer,
+            lost_Mb=state.lost_Mb + lost, sent_Mb=state.sent_Mb + rate_sent_Mbps * dt,
+            last_command=command,
+            obstacles=tuple(self._move(o, next_step) for o in state.obstacles))
+
+    def _move(self, o: Obstacle, next_step: int) -> Obstacle:
+        sc = self.scenario
+        std = sc.obstacles[o.id].noise_std_m
+        nx, ny = (streams.stream(sc.seed, next_step, streams.OBSTACLE_NOISE, o.id).normal(0.0, std, 2)
+                  if std > 0.0 else (0.0, 0.0))
+        return Obstacle(id=o.id, x_m=o.x_m + o.vx_mps * sc.dt_s + float(nx),
+                        y_m=o.y_m + o.vy_mps * sc.dt_s + float(ny),
+                        vx_mps=o.vx_mps, vy_mps=o.vy_mps, radius_m=o.radius_m)
