@@ -26,6 +26,7 @@ import math
 import os
 import queue
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -126,6 +127,10 @@ class Lockstep:
                             p.encode(p.make(p.SHUTDOWN, 0, 0.0, {"reason": "run ended"})))
             except Exception:  # noqa: BLE001 - shutting down regardless
                 pass
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                # A stopped (SIGSTOP) process would not act on SIGTERM until continued.
+                proc.send_signal(signal.SIGCONT)
         deadline = time.monotonic() + 3.0
         for proc in self.procs.values():
             try:

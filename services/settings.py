@@ -169,6 +169,12 @@ class PlannerSettings:
     slack_weight: float = _f(1e4, "penalty on the slacks of the soft buffer, collision and "
                                   "power constraints", lo=0.0, hi=1e12)
     max_iterations: int = _f(100, "solver iteration limit per step", lo=1, hi=10000)
+    solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
+                                       "with the warm start gives ~3 iterations per step)",
+                                 lo=1e-12, hi=1.0, lo_open=True)
+    warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
+                                         "(the cold first solve uses Ipopt's default 0.1)",
+                                   lo=1e-12, hi=1.0, lo_open=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,10 +182,18 @@ class SafetySettings:
     """CBF-QP safety filter (Sec. IV-C)."""
     enabled: bool = _f(True, "false bypasses the filter (the nominal command is applied)")
     r_safe_m: float = _f(0.35, "safety radius: h = |p - p_o|^2 - r_safe^2", lo=0.0, hi=10.0)
-    alpha1: float = _f(2.0, "gain of the class-K function alpha_1(h) = alpha1 h", lo=0.0,
+    alpha1: float = _f(1.0, "gain (1/s) of the class-K function alpha_1(h) = alpha1 h of the "
+                            "HOCBF on [x, y, theta, v] with inputs [a, omega]", lo=0.0,
                        hi=1e4, lo_open=True)
-    alpha2: float = _f(2.0, "gain of the class-K function alpha_2(h) = alpha2 h", lo=0.0,
-                       hi=1e4, lo_open=True)
+    alpha2: float = _f(2.0, "gain (1/s) of the class-K function alpha_2(h_2) = alpha2 h_2",
+                       lo=0.0, hi=1e4, lo_open=True)
+    margin_m: float = _f(0.1, "added to r_safe in the continuous-time HOCBF condition, so that "
+                               "sampling (dt) and obstacle noise stay outside the true disc",
+                         lo=0.0, hi=5.0)
+    accel_weight: float = _f(1.0, "weight of (a - a_nom)^2 in the QP cost (a = dv/dt, m/s^2)",
+                             lo=0.0, hi=1e6, lo_open=True)
+    omega_weight: float = _f(1.0, "weight of (omega - omega_nom)^2 in the QP cost (rad/s)",
+                             lo=0.0, hi=1e6, lo_open=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -374,5 +388,6 @@ def iter_keys(cls=Scenario, prefix: str = ""):
             default = f.default
         else:
             default = None
-        yield key, _type_name(tp), default, f.metadata.get("doc", "") + _range(f.metadata) + (
-            _choices(f.metadata) and ";" + _choices(f.metadata))
+        allowed = _range(f.metadata).replace(" within ", "range ") or _choices(f.metadata).strip()
+        yield key, _type_name(tp), default, f.metadata.get("doc", "") + (
+            f" ({allowed})" if allowed else "")

@@ -1,0 +1,97 @@
+"""Shared fixtures: paths, the paper's scenarios and a short scenario for process tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from orchestrator.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIOS = REPO / "scenarios"
+
+
+@pytest.fixture
+def scenario1():
+    return load_scenario(SCENARIOS / "scenario1.toml")[0]
+
+
+@pytest.fixture
+def scenario2():
+    return load_scenario(SCENARIOS / "scenario2.toml")[0]
+
+
+SHORT_TOML = """
+name = "short"
+dt_s = 0.1
+max_duration_s = {duration}
+seed = {seed}
+
+[robot]
+start = [0.5, 5.0, 0.0]
+goal = [9.5, 5.0]
+
+[base_station]
+position = [0.0, 0.0]
+
+[[obstacles]]
+position = [2.0, 2.8]
+velocity = [0.0, 0.25]
+
+[[obstacles]]
+position = [3.0, 6.0]
+velocity = [0.0, -0.2]
+
+[planner]
+method = "{method}"
+horizon = 15
+"""
+
+
+@pytest.fixture
+def short_scenario_file(tmp_path):
+    """Write a short (a few seconds) scenario; returns a factory (seed, method, duration)."""
+    def make(seed: int = 1, method: str = "proposed", duration: float = 2.5, name: str = "short.toml"):
+        path = tmp_path / name
+        path.write_text(SHORT_TOML.format(seed=seed, method=method, duration=duration))
+        return path
+    return make
+
+
+def _children_of(pid: int) -> list[int]:
+    """Every live descendant of pid (from /proc), to check that nothing is left behind."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] == "Z":
+            continue
+        children.setdefault(int(fields[1]), []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+@pytest.fixture
+def no_leftover_processes():
+    """Fails the test if it leaves a child process of the test runner alive."""
+    before = set(_children_of(os.getpid()))
+    yield
+    left = [pid for pid in _children_of(os.getpid()) if pid not in before]
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not left, f"processes left behind: {left}"

@@ -1,0 +1,127 @@
+"""Lockstep runs: the cycle order, determinism, and multi-process runs over Zenoh.
+
+Process tests start real service processes (as `cosim run` does) on loopback with a free
+port, and check that every process they started is gone afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from orchestrator.inprocess import run_inprocess
+from orchestrator.lockstep import Lockstep, RunError
+from orchestrator.recorder import read_messages, read_metadata
+from orchestrator.scenario import load_scenario
+from services import protocol as p
+
+SUMMARY_KEYS = {"scenario", "method", "seed", "steps", "duration_s", "reached_goal",
+                "motion_energy_J", "comm_energy_J", "total_energy_J", "lost_Mb", "max_buffer_Mb",
+                "min_buffer_Mb", "power_violations", "max_tx_power_W", "nlos_steps",
+                "nlos_tx_steps", "min_clearance_m", "collisions", "cbf_interventions", "solve_ms",
+                "deadline_misses", "final_buffer_Mb", "drain_energy_J"}
+
+
+def _deterministic(path, run_id):
+    """(topic, log_time, message) of every non-stats message, run id stripped from the key."""
+    return [(p.topic_of(run_id, key), t, msg) for key, t, msg in read_messages(path)
+            if not p.is_stats(p.topic_of(run_id, key))]
+
+
+def _steps_in_file_order(path, run_id):
+    order: dict[int, list[str]] = {}
+    for key, _t, msg in read_messages(path):
+        order.setdefault(msg["step"], []).append(p.topic_of(run_id, key))
+    return order
+
+
+def test_in_process_cycle_order(short_scenario_file):
+    scenario, _ = load_scenario(short_scenario_file(duration=1.0))
+    run = run_inprocess(scenario)
+    by_step: dict[int, list[str]] = {}
+    for topic, msg in run.messages:
+        by_step.setdefault(msg["step"], []).append(topic)
+    assert sorted(by_step) == list(range(11))
+    for step, topics in by_step.items():
+        assert tuple(topics) == p.CYCLE_ORDER, step
+    # The world applies step k's filtered command: x_{k+1} follows from safety/command_k.
+    states = [m for t, m in run.messages if t == p.WORLD_STATE]
+    safe = [m for t, m in run.messages if t == p.SAFETY_COMMAND]
+    assert states[1]["last_command"] == {k: safe[0][k] for k in ("v_mps", "omega_radps", "rate_Mbps")}
+
+
+def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tmp_path,
+                                                         no_leftover_processes):
+    path = short_scenario_file(seed=7, duration=2.0)
+    scenario, _ = load_scenario(path)
+    text = path.read_text()
+    a = Lockstep(scenario, text, tmp_path / "a", run_id="det-a").run()
+    b = Lockstep(scenario, text, tmp_path / "b", run_id="det-b").run()
+    other_seed, _ = load_scenario(path, [("seed", 8)])
+    c = Lockstep(other_seed, text, tmp_path / "c", run_id="det-c").run()
+
+    msgs_a = _deterministic(a.trace_path, "det-a")
+    assert len(msgs_a) == 21 * len([t for t in p.CYCLE_ORDER if not p.is_stats(t)])
+    assert msgs_a == _deterministic(b.trace_path, "det-b")
+
+    # Another seed: other fading (and obstacle noise), so other link messages.
+    fading = lambda run, rid: [m["fading_dB"] for t, _, m in _deterministic(run.trace_path, rid)
+                               if t == p.CHANNEL_LINK]
+    assert fading(a, "det-a") != fading(c, "det-c")
+
+    # Within each step the messages come in the documented cycle order, log_time = t_s.
+    for step, topics in _steps_in_file_order(a.trace_path, "det-a").items():
+        assert tuple(topics) == p.CYCLE_ORDER + (p.ORCHESTRATOR_STATS,), step
+    assert all(t == round(m["t_s"] * 1e9) for _, t, m in msgs_a)
+
+    # The transport changes nothing: the in-process cycle gives the same messages.
+    inproc = [(t, round(m["t_s"] * 1e9), m) for t, m in run_inprocess(scenario).messages
+              if not p.is_stats(t)]
+    assert json.loads(json.dumps(inproc)) == json.loads(json.dumps(msgs_a))
+
+    meta = read_metadata(a.trace_path)
+    assert meta["scenario"]["toml"] == text
+    assert json.loads(meta["scenario"]["resolved_json"])["seed"] == 7
+    assert meta["versions"]["eclipse-zenoh"] and meta["versions"]["casadi"]
+    assert meta["run"]["run_id"] == "det-a"
+    assert SUMMARY_KEYS <= set(json.loads((tmp_path / "a" / "summary.json").read_text()))
+
+
+def test_cosim_run_command(short_scenario_file, tmp_path, no_leftover_processes):
+    path = short_scenario_file(duration=1.0)
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(path),
+                           "--method", "motion_baseline", "--seed", "3", "--out", str(out)],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["method"] == "motion_baseline" and summary["seed"] == 3
+    assert summary["steps"] == 10
+    assert "short / motion_baseline / seed 3" in proc.stdout
+    assert (out / "trace.mcap").stat().st_size > 0
+
+
+@pytest.mark.parametrize("victim, sig", [("planner", signal.SIGSTOP), ("world", signal.SIGKILL)])
+def test_a_service_that_stops_answering_ends_the_run_naming_it(short_scenario_file, tmp_path,
+                                                                victim, sig, no_leftover_processes):
+    scenario, _ = load_scenario(short_scenario_file(duration=5.0),
+                                [("orchestrator.step_timeout_s", 2.0)])
+    run = None
+
+    def strike(step, _produced):
+        if step == 3:
+            os.kill(run.procs[victim].pid, sig)
+
+    run = Lockstep(scenario, "", tmp_path / "fault", progress=strike)
+    with pytest.raises(RunError, match=f"'?{victim}'?"):
+        run.run()
+    assert all(proc.poll() is not None for proc in run.procs.values())
+    # Everything recorded before the fault is readable.
+    steps = {m["step"] for _, _, m in read_messages(tmp_path / "fault" / "trace.mcap")}
+    assert {0, 1, 2, 3} <= steps

@@ -1,0 +1,103 @@
+"""The wire protocol: keys, schemas, validation; the component contracts agree with it."""
+
+import math
+
+import msgpack
+import pytest
+
+from services import protocol as p
+from services.registry import COMPONENTS
+from services.component import Component, Reaction, Scheduler
+
+
+def _state(**changes):
+    body = {"robot": {"x_m": 1.0, "y_m": 2.0, "theta_rad": 0.0}, "buffer_Mb": 400.0,
+            "lost_Mb": 0.0, "sent_Mb": 0.0,
+            "last_command": {"v_mps": 0.0, "omega_radps": 0.0, "rate_Mbps": 500.0},
+            "obstacles": [{"id": 0, "x_m": 3.0, "y_m": 3.0, "vx_mps": 0.0, "vy_mps": 0.2,
+                           "radius_m": 0.25}]}
+    body.update(changes)
+    return p.make(p.WORLD_STATE, 3, 0.3, body)
+
+
+def test_round_trip():
+    msg = _state()
+    assert p.decode(p.WORLD_STATE, p.encode(msg)) == msg
+    assert p.key("run-1", p.WORLD_STATE) == "cosim/run-1/world/state"
+    assert p.topic_of("run-1", "cosim/run-1/channel/tx") == "channel/tx"
+
+
+@pytest.mark.parametrize("payload", [b"\xc1", b"", b"not msgpack at all \xff\xfe",
+                                     msgpack.packb([1, 2, 3]), msgpack.packb({1: 2})])
+def test_junk_is_rejected(payload):
+    with pytest.raises(p.ProtocolError):
+        p.decode(p.WORLD_STATE, payload)
+
+
+@pytest.mark.parametrize("mutate", [
+    lambda m: m.pop("buffer_Mb"),                              # missing field
+    lambda m: m.update(extra=1),                               # unknown field
+    lambda m: m.update(buffer_Mb="400"),                       # wrong type
+    lambda m: m.update(buffer_Mb=math.nan),                    # NaN
+    lambda m: m.update(buffer_Mb=math.inf),                    # inf
+    lambda m: m.update(buffer_Mb=-1.0),                        # out of range
+    lambda m: m["robot"].update(x_m=True),                     # bool is not a number
+    lambda m: m.update(v=p.PROTOCOL_VERSION + 1),              # other protocol version
+    lambda m: m.update(step=-1),                               # negative step
+    lambda m: m["obstacles"][0].pop("id"),                     # nested missing field
+])
+def test_bad_messages_are_rejected(mutate):
+    msg = _state()
+    mutate(msg)
+    with pytest.raises(p.ProtocolError):
+        p.decode(p.WORLD_STATE, msgpack.packb(msg))
+
+
+def test_bad_run_ids_are_refused():
+    for bad in ("", "a/b", "a*", "x" * 65, "a b"):
+        with pytest.raises(p.ProtocolError):
+            p.key(bad, p.TICK)
+
+
+def test_only_stats_topics_carry_wall_clock_fields():
+    for topic, schema in p.SCHEMAS.items():
+        timing = [f for f in schema if f.endswith("_ms")]
+        assert not timing or p.is_stats(topic), (topic, timing)
+
+
+def test_component_contracts_match_the_protocol(scenario1):
+    """Every topic the orchestrator waits for has exactly one producer, as declared."""
+    from services.registry import build_component
+    writers = {}
+    for name in COMPONENTS:
+        comp = build_component(name, scenario1)
+        for topic in comp.writes:
+            writers.setdefault(topic, []).append(name)
+        assert comp.reads <= set(p.SCHEMAS), name
+    assert writers == {t: [svc] for t, svc in p.PRODUCER.items()}
+    assert set(p.CYCLE_ORDER) == {p.TICK, *p.PRODUCER}
+
+
+def test_scheduler_fires_once_when_all_inputs_are_there():
+    calls = []
+
+    class Echo(Component):
+        name = "echo"
+
+        def __init__(self):
+            self.reactions = (Reaction("r", ((p.TICK, 0), (p.CHANNEL_TX, -1)), (p.SHUTDOWN,),
+                                       lambda step, inp: calls.append((step, sorted(inp))) or
+                                       {p.SHUTDOWN: {"reason": f"step {step}"}}),)
+
+    s = Scheduler(Echo())
+    tick = lambda k: p.make(p.TICK, k, k * 0.1, {})
+    tx = lambda k: p.make(p.CHANNEL_TX, k, k * 0.1, {"rate_cmd_Mbps": 1.0, "rate_sent_Mbps": 1.0,
+                                                    "tx_power_W": 0.0, "power_violation": False,
+                                                    "rate_max_power_Mbps": 10.0})
+    out = s.offer(p.TICK, tick(0))                   # step 0 needs no previous tx
+    assert [m["reason"] for _, m in out] == ["step 0"]
+    assert s.offer(p.TICK, tick(1)) == []            # waits for tx of step 0
+    out = s.offer(p.CHANNEL_TX, tx(0))
+    assert [(t, m["step"], m["t_s"]) for t, m in out] == [(p.SHUTDOWN, 1, 0.1)]
+    assert s.offer(p.TICK, tick(1)) == []            # a duplicate never fires twice
+    assert calls == [(0, [p.TICK]), (1, [p.CHANNEL_TX, p.TICK])]

@@ -1,0 +1,68 @@
+"""World core and energy model against hand-computed values."""
+
+import math
+
+import pytest
+
+from services.settings import RobotSettings, Scenario
+from services.types import Command
+from services.world.core import WorldCore
+from services.world.energy import motion_energy_J
+
+
+def _scenario(**buffer):
+    return Scenario.from_dict({
+        "name": "t", "robot": {"start": [1.0, 2.0, 0.0], "goal": [9.0, 9.0]},
+        "buffer": {"initial_Mb": 400.0, "max_Mb": 700.0, "psi_Mbps": 500.0, **buffer},
+        "obstacles": [{"position": [5.0, 5.0], "velocity": [0.1, -0.2], "noise_std_m": 0.0},
+                      {"position": [3.0, 3.0], "velocity": [0.0, 0.0], "noise_std_m": 0.05}]})
+
+
+def test_unicycle_step():
+    world = WorldCore(_scenario())
+    s0 = world.initial_state()
+    assert s0.last_command == Command(0.0, 0.0, 500.0)  # R_prev = psi (MODEL.md)
+    s1 = world.advance(s0, Command(1.0, 0.5, 0.0), 500.0)
+    assert (s1.pose.x_m, s1.pose.y_m, s1.pose.theta_rad) == pytest.approx((1.1, 2.0, 0.05))
+    s2 = world.advance(s1, Command(1.0, 0.0, 0.0), 500.0)
+    assert s2.pose.x_m == pytest.approx(1.1 + 0.1 * math.cos(0.05))
+    assert s2.pose.y_m == pytest.approx(2.0 + 0.1 * math.sin(0.05))
+    assert s2.step == 2 and s2.t_s == pytest.approx(0.2)
+
+
+def test_buffer_fills_and_counts_loss_on_overflow():
+    world = WorldCore(_scenario())
+    s = world.initial_state()
+    # Send nothing: +50 Mb per step; 400 -> 700 after 6 steps, then 50 Mb lost per step.
+    for _ in range(8):
+        s = world.advance(s, Command(0.0, 0.0, 0.0), 0.0)
+    assert s.buffer_Mb == pytest.approx(700.0)
+    assert s.lost_Mb == pytest.approx(100.0)
+    s = world.advance(s, Command(0.0, 0.0, 1200.0), 1200.0)
+    assert s.buffer_Mb == pytest.approx(630.0)
+    assert s.sent_Mb == pytest.approx(120.0)
+
+
+def test_obstacles_move_linearly_with_seeded_noise():
+    world = WorldCore(_scenario())
+    s1 = world.advance(world.initial_state(), Command(0, 0, 0), 0)
+    noiseless, noisy = s1.obstacles
+    assert (noiseless.x_m, noiseless.y_m) == pytest.approx((5.01, 4.98))
+    assert (noisy.x_m, noisy.y_m) != (3.0, 3.0)
+    again = WorldCore(_scenario()).advance(WorldCore(_scenario()).initial_state(), Command(1, 0, 0), 9)
+    assert again.obstacles == s1.obstacles  # the robot's input never shifts a draw
+
+
+def test_motion_energy_hand_computed():
+    robot = RobotSettings(start=(0, 0, 0), goal=(1, 1))
+    dt = 0.1
+    # Step 0: v 0 -> 1 (a = 10): m v a = 90 W; rolling 2 mu m g |v| = 14.48 W
+    # Step 1: v = 1 constant: rolling only; omega 0.5 with beta 5: I w b = 0.405 W,
+    #         max(|v|, |b w|) = 1.
+    # Step 2: v = 0 (decelerating: no regeneration), omega 0.5: rolling on b w = 0.0925.
+    e = motion_energy_J([1.0, 1.0, 0.0], [0.0, 0.5, 0.5], robot, dt)
+    rolling = 2 * 0.082 * 9 * 9.81
+    expected = (90 + rolling) * dt + (0.162 * 0.5 * 5 + rolling) * dt + rolling * 0.185 * 0.5 * dt
+    assert e == pytest.approx(expected)
+    # 11 m straight at 1 m/s: ~160 J of rolling (MODEL.md) plus m v a dt = 9 J to start.
+    assert motion_energy_J([1.0] * 110, [0.0] * 110, robot, dt) == pytest.approx(rolling * 11 + 9.0)
