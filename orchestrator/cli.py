@@ -64,7 +64,8 @@ def cmd_run(args) -> int:
     text = Path(args.scenario).read_text(encoding="utf-8")
     progress = None if args.quiet else format_progress(scenario)
     try:
-        result = Lockstep(scenario, text, out, run_id=args.run_id, progress=progress).run()
+        result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
+                          spawn_services=not args.external_services).run()
     except RunError as exc:
         if progress and sys.stderr.isatty():
             print(file=sys.stderr)
@@ -100,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="output directory (default runs/<name>-<method>-s<seed>; "
                                    "files of an earlier run there are replaced)")
     run.add_argument("--run-id", help="the run's id in the Zenoh keys (default: generated)")
+    run.add_argument("--port", type=int, help="the orchestrator's loopback port (default: a free one)")
+    run.add_argument("--external-services", action="store_true",
+                     help="do not start the services; wait for services started by hand with "
+                          "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT`")
     run.add_argument("--quiet", action="store_true", help="no progress line")
     run.add_argument("--json", action="store_true", help="also print the summary as JSON")
     run.set_defaults(func=cmd_run)

@@ -78,13 +78,17 @@ def _log_tail(path: Path, lines: int = 12) -> str:
 class Lockstep:
     def __init__(self, scenario: Scenario, scenario_text: str, out_dir: Path,
                  run_id: str | None = None, port: int | None = None,
-                 progress: Callable[[int, dict], None] | None = None):
+                 progress: Callable[[int, dict], None] | None = None,
+                 spawn_services: bool = True):
         self.scenario = scenario
         self.scenario_text = scenario_text
         self.out_dir = Path(out_dir)
         self.run_id = p.check_run_id(run_id or new_run_id(scenario))
         self.port = port
         self.progress = progress
+        # False: the services are started by hand (`cosim service NAME --run-id ID
+        # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
+        self.spawn_services = spawn_services
         self.procs: dict[str, subprocess.Popen] = {}
         self.rejected: dict[str, int] = {}
 
@@ -168,7 +172,11 @@ class Lockstep:
                 lambda s: inbox.put(("alive", p.service_of_liveliness(self.run_id, str(s.key_expr)),
                                      s.kind == zenoh.SampleKind.PUT)),
                 history=True)
-            self._start_services(endpoint)
+            if self.spawn_services:
+                self._start_services(endpoint)
+            else:
+                print(f"waiting for services: cosim service NAME --run-id {self.run_id} "
+                      f"--endpoint {endpoint}", file=sys.stderr, flush=True)
             self._wait_ready(inbox)
             recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
                                 {"endpoint": endpoint, "command": " ".join(sys.argv)})

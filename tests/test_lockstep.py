@@ -125,3 +125,26 @@ def test_a_service_that_stops_answering_ends_the_run_naming_it(short_scenario_fi
     # Everything recorded before the fault is readable.
     steps = {m["step"] for _, _, m in read_messages(tmp_path / "fault" / "trace.mcap")}
     assert {0, 1, 2, 3} <= steps
+
+
+def test_services_started_by_hand(short_scenario_file, tmp_path, no_leftover_processes):
+    """`cosim service NAME --run-id ID --endpoint ...` started by hand joins a run."""
+    from orchestrator.lockstep import free_port
+    scenario, _ = load_scenario(short_scenario_file(duration=0.5))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    services = [subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "service", name,
+                                  "--run-id", "by-hand", "--endpoint", endpoint],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                for name in p.SERVICES]
+    try:
+        result = Lockstep(scenario, "", tmp_path / "hand", run_id="by-hand", port=port,
+                          spawn_services=False).run()
+        assert result.summary["steps"] == 5
+        for proc in services:   # they leave on the orchestrator's shutdown message
+            assert proc.wait(timeout=10) == 0
+    finally:
+        for proc in services:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
