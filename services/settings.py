@@ -172,9 +172,13 @@ class PlannerSettings:
     solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
                                        "with the warm start gives ~3 iterations per step)",
                                  lo=1e-12, hi=1.0, lo_open=True)
-    warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
+    warm_start_mu_init: float = _f(1e-6, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",
                                    lo=1e-12, hi=1.0, lo_open=True)
+    cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step, after "
+                                        "a reset or a failure): from no warm start the "
+                                        "nonconvex problem can need a few hundred",
+                                  lo=1, hi=100000)
 
 
 @dataclass(frozen=True, kw_only=True)
