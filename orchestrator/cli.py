@@ -20,11 +20,15 @@ from services.settings import ScenarioError
 EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
-def _scenario_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scenario", help="scenario file (TOML), e.g. scenarios/scenario1.toml")
-    parser.add_argument("--method", choices=("proposed", "motion_baseline", "comm_baseline"),
-                        help="override planner.method")
-    parser.add_argument("--seed", type=int, help="override seed (obstacle noise, fading)")
+def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> None:
+    parser.add_argument("scenario", nargs=None if single_run else "?",
+                        help="scenario file (TOML), e.g. scenarios/scenario1.toml")
+    if single_run:
+        parser.add_argument("--method", choices=("proposed", "motion_baseline", "comm_baseline"),
+                            help="override planner.method")
+        parser.add_argument("--seed", type=int, help="override seed (obstacle noise, fading)")
+    else:
+        parser.set_defaults(method=None, seed=None)
     parser.add_argument("--psi-Mbps", dest="psi_Mbps", type=float,
                         help="override buffer.psi_Mbps, the incoming data rate")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
@@ -80,6 +84,127 @@ def cmd_run(args) -> int:
     return EXIT_OK
 
 
+class _Progress:
+    """runs done / total with ETA (tqdm), reused runs counted as done."""
+
+    def __init__(self, total: int, what: str):
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, unit="run", desc=what, file=sys.stderr, dynamic_ncols=True,
+                        bar_format="{desc}: {n_fmt}/{total_fmt} runs |{bar}| {elapsed} elapsed, ETA {remaining}{postfix}")
+        self.failed = 0
+
+    def __call__(self, result: dict) -> None:
+        if result.get("status") != "ok":
+            self.failed += 1
+            self.bar.set_postfix_str(f"{self.failed} failed")
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _seeds(text: str) -> list[int]:
+    from orchestrator.batch import parse_seeds
+    try:
+        return parse_seeds(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cmd_compare(args) -> int:
+    from orchestrator import compare, random_scenario
+    from orchestrator.batch import execute
+    from orchestrator.scenario import load_scenario
+    if (args.scenario is None) == (args.random_scenarios is None):
+        print("cosim compare: give a SCENARIO file or --random-scenarios N (not both)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    seeds = args.seeds or (list(range(1, 21)) if args.scenario else None)
+    try:
+        overrides = _overrides(args)
+        if args.scenario:
+            scenario, _ = load_scenario(args.scenario, overrides)
+            name, psi = scenario.name, scenario.buffer.psi_Mbps
+    except ScenarioError as exc:
+        print(f"cosim compare: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.scenario:
+        out = Path(args.out) if args.out else Path("runs") / f"compare-{name}"
+        specs = compare.plan(args.scenario, seeds, out, methods=args.methods, extra=overrides)
+        title_what = f"{name}: {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), psi = {psi:g} Mbps"
+    else:
+        n = args.random_scenarios
+        name = f"random family 1-{n}"
+        out = Path(args.out) if args.out else Path("runs") / f"compare-random-{n}"
+        specs = []
+        for k in range(1, n + 1):
+            path = out / "scenarios" / f"random-{k}.toml"
+            random_scenario.write(k, path)
+            try:
+                load_scenario(path, overrides)
+            except ScenarioError as exc:
+                print(f"cosim compare: {exc}", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            specs += compare.plan(str(path), seeds or [k], out, methods=args.methods, extra=overrides,
+                                  label=f"random-{k}")
+        title_what = (f"{n} random scenarios (orchestrator/random_scenario.py), "
+                      f"{'seeds ' + ','.join(map(str, seeds)) if seeds else 'one seed each'}")
+    progress = _Progress(len(specs), f"compare {name}")
+    try:
+        results = execute(specs, jobs=args.jobs, on_done=progress)
+    finally:
+        progress.close()
+    agg = compare.aggregate(results, methods=args.methods)
+    title = f"{title_what}; energies under 'report', lost data under 'clip'"
+    print(compare.format_table(agg, title, methods=args.methods))
+    csv_path, json_path = compare.write_outputs(out, results, agg, {
+        "scenario": name, "scenario_file": str(args.scenario), "seeds": seeds,
+        "random_scenarios": args.random_scenarios,
+        "methods": list(args.methods), "overrides": [list(o) for o in overrides]})
+    print(f"wrote {csv_path} and {json_path} (runs in {out / 'runs'})")
+    return EXIT_RUN_FAILED if agg["failed"] else EXIT_OK
+
+
+def cmd_scenario_random(args) -> int:
+    from orchestrator import random_scenario
+    scenario = random_scenario.write(args.seed, Path(args.out))
+    print(f"wrote {args.out}: {scenario.name}, base station {list(scenario.base_station.position)}, "
+          f"{len(scenario.obstacles)} obstacles, start {list(scenario.robot.start[:2])} -> goal "
+          f"{list(scenario.robot.goal)}")
+    return EXIT_OK
+
+
+def cmd_sweep(args) -> int:
+    from orchestrator import sweep
+    from orchestrator.batch import execute
+    from orchestrator.scenario import load_scenario
+    try:
+        grid = [sweep.parse_grid(g) for g in args.grid]
+        overrides = _overrides(args)
+        # Validate every grid point before anything runs (exit 2, nothing written).
+        import itertools
+        for combo in itertools.product(*(values for _, values in grid)):
+            scenario, _ = load_scenario(args.scenario, [*overrides, *zip([k for k, _ in grid], combo)])
+    except ValueError as exc:  # ScenarioError is a ValueError
+        print(f"cosim sweep: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{scenario.name}"
+    specs = sweep.plan(args.scenario, grid, args.methods, args.seeds, out, extra=overrides)
+    progress = _Progress(len(specs), f"sweep {scenario.name}")
+    try:
+        results = execute(specs, jobs=args.jobs, cluster=args.cluster, on_done=progress)
+    finally:
+        progress.close()
+    path = sweep.write_csv(out / "sweep.csv", [k for k, _ in grid], results)
+    reused = sum(1 for r in results if r.get("reused"))
+    failed = [r for r in results if r.get("status") != "ok"]
+    print(f"{len(results)} runs ({reused} reused from an earlier sweep, {len(failed)} failed); "
+          f"wrote {path}")
+    for r in failed[:5]:
+        print(f"  failed: {r.get('grid')} {r['method']} seed {r['seed']}: "
+              f"{str(r.get('error')).splitlines()[0]}", file=sys.stderr)
+    return EXIT_RUN_FAILED if failed else EXIT_OK
+
+
 def cmd_service(args, rest: list[str]) -> int:
     from services.runtime import main as service_main
     return service_main(args.name, rest)
@@ -108,6 +233,57 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress line")
     run.add_argument("--json", action="store_true", help="also print the summary as JSON")
     run.set_defaults(func=cmd_run)
+
+    cmp = sub.add_parser("compare", help="the three methods on the same seeds: tables like the paper's",
+                         description="Run proposed, motion_baseline and comm_baseline on the same seeds "
+                                     "under both power conventions (report: energies; clip: lost data) "
+                                     "and print mean, 95% CI and median per method, and the paired "
+                                     "total-energy reduction of the proposed method. Writes "
+                                     "DIR/compare.csv, DIR/compare.json and DIR/runs/*. Finished runs "
+                                     "(same scenario, overrides, seed and code) are reused.")
+    _scenario_args(cmp, single_run=False)
+    cmp.add_argument("--seeds", type=_seeds, default=None,
+                     help="e.g. 1-20 (default for a scenario file), 1,4,9; with --random-scenarios "
+                          "the default is one run per scenario with its own seed")
+    cmp.add_argument("--random-scenarios", type=int, metavar="N",
+                     help="instead of SCENARIO: compare over N scenarios drawn from the random family "
+                          "(cosim scenario random --seed 1..N)")
+    cmp.add_argument("--methods", nargs="+", default=["proposed", "motion_baseline", "comm_baseline"],
+                     choices=("proposed", "motion_baseline", "comm_baseline"), help="methods to run")
+    cmp.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: number of cores)")
+    cmp.add_argument("--out", help="output directory (default runs/compare-<name>)")
+    cmp.set_defaults(func=cmd_compare)
+
+    sw = sub.add_parser("sweep", help="a grid over scenario keys x methods x seeds, one CSV",
+                        description="Run every point of a grid over scenario keys (several --grid "
+                                    "options make a product) for each method and seed, and write "
+                                    "DIR/sweep.csv with one row per run and the grid values as "
+                                    "columns. Resumable: finished runs (same scenario, overrides, "
+                                    "seed and code) are not run again.")
+    _scenario_args(sw, single_run=False)
+    sw.add_argument("--grid", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
+                    help="one axis of the grid, e.g. buffer.psi_Mbps=100,500,1000 (repeatable)")
+    sw.add_argument("--methods", nargs="+", default=["proposed"],
+                    choices=("proposed", "motion_baseline", "comm_baseline"),
+                    help="methods to run (default: proposed)")
+    sw.add_argument("--seeds", type=_seeds, default=_seeds("1"), help="e.g. 1-5 (default 1)")
+    sw.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: number of cores)")
+    sw.add_argument("--cluster", metavar="tcp://HOST:8786",
+                    help="run on an existing Dask distributed scheduler instead of a local pool")
+    sw.add_argument("--out", help="output directory (default runs/sweep-<name>)")
+    sw.set_defaults(func=cmd_sweep)
+
+    scen = sub.add_parser("scenario", help="scenario tools (random families)")
+    scen_sub = scen.add_subparsers(dest="scenario_command", required=True)
+    rnd = scen_sub.add_parser("random", help="draw a valid scenario from the documented random family",
+                              description="Draw a scenario in the spirit of the paper: base station on the "
+                                          "boundary, a crossing start -> goal, 3-6 obstacles whose shadows "
+                                          "lie on the reference path, goal in LOS at arrival. The "
+                                          "distribution is documented in orchestrator/random_scenario.py "
+                                          "and docs/scenarios.md.")
+    rnd.add_argument("--seed", type=int, required=True, help="family seed (also the scenario's seed)")
+    rnd.add_argument("--out", required=True, help="TOML file to write")
+    rnd.set_defaults(func=cmd_scenario_random)
 
     service = sub.add_parser("service", help="serve one component (started by `cosim run`)",
                              add_help=False)

@@ -1,0 +1,155 @@
+"""`cosim compare`: the three methods on the same seeds, under both power conventions.
+
+Every (method, power policy, seed) is one full run. Energies are reported under
+``report`` (the paper's convention: a baseline may need more than 1 W, and that energy
+counts); lost data under ``clip`` (the radio obeys P_max and what it cannot send stays in
+the buffer, overflowing it). Final buffer and drain energy sit next to the energies so
+that no method looks good by arriving full. Fading makes fixed-rate NLOS energy
+heavy-tailed, so every figure has its median next to its mean.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+from orchestrator import stats
+from orchestrator.batch import RunSpec, execute
+
+METHODS = ("proposed", "motion_baseline", "comm_baseline")
+BASELINES = ("motion_baseline", "comm_baseline")
+POLICIES = ("report", "clip")
+
+# (summary field, label, unit, power policy it is read under)
+TABLE_ROWS = (
+    ("motion_energy_J", "motion energy", "J", "report"),
+    ("comm_energy_J", "communication energy", "J", "report"),
+    ("total_energy_J", "total energy", "J", "report"),
+    ("duration_s", "time to goal", "s", "report"),
+    ("final_buffer_Mb", "final buffer", "Mb", "report"),
+    ("drain_energy_J", "drain energy", "J", "report"),
+    ("power_violations", "power violations (steps)", "", "report"),
+    ("nlos_tx_steps", "NLOS transmit steps", "", "report"),
+    ("collisions", "collision steps", "", "report"),
+    ("cbf_interventions", "CBF interventions", "", "report"),
+    ("solve_ms.median", "solve time (median per run)", "ms", "report"),
+    ("lost_Mb", "lost data (clip)", "Mb", "clip"),
+    ("total_energy_J", "total energy (clip)", "J", "clip"),
+)
+
+CSV_FIELDS = ("scenario", "method", "power_policy", "seed", "status", "reached_goal", "steps",
+              "duration_s", "motion_energy_J", "comm_energy_J", "total_energy_J", "lost_Mb",
+              "final_buffer_Mb", "drain_energy_J", "max_buffer_Mb", "min_buffer_Mb",
+              "power_violations", "max_tx_power_W", "nlos_steps", "nlos_tx_steps",
+              "min_clearance_m", "collisions", "cbf_interventions", "deadline_misses",
+              "solve_ms_median", "solve_ms_p95", "solve_ms_max", "out_dir")
+
+
+def _field(summary: dict, name: str):
+    value = summary
+    for part in name.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
+
+
+def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[str] = METHODS,
+         policies: Sequence[str] = POLICIES, extra: Sequence[tuple[str, object]] = (),
+         label: str | None = None) -> list[RunSpec]:
+    specs = []
+    for method in methods:
+        for policy in policies:
+            for seed in seeds:
+                runs = out / "runs" / label if label else out / "runs"
+                run_dir = runs / f"{method}-{policy}-s{seed}"
+                specs.append(RunSpec(
+                    scenario_path=str(scenario_path),
+                    overrides=(*extra, ("planner.method", method), ("channel.power_policy", policy),
+                               ("seed", seed)),
+                    out_dir=str(run_dir),
+                    labels={"method": method, "power_policy": policy, "seed": seed,
+                            **({"family": label} if label else {})}))
+    return specs
+
+
+def aggregate(results: Sequence[dict], methods: Sequence[str] = METHODS) -> dict:
+    ok = [r for r in results if r.get("status") == "ok"]
+    by = lambda m, pol: sorted((r for r in ok if r["method"] == m and r["power_policy"] == pol),
+                               key=lambda r: (r.get("family", ""), r["seed"]))
+    table: dict = {}
+    for method in methods:
+        table[method] = {}
+        for name, _label, _unit, policy in TABLE_ROWS:
+            values = [_field(r, name) for r in by(method, policy)]
+            table[method][f"{name}@{policy}"] = stats.estimate(
+                [v for v in values if v is not None]).as_dict()
+        runs = by(method, "report")
+        table[method]["reached_goal"] = sum(1 for r in runs if r["reached_goal"])
+        table[method]["runs"] = len(runs)
+    reductions: dict = {}
+    if "proposed" in methods:
+        proposed = {(r.get("family", ""), r["seed"]): r for r in by("proposed", "report")}
+        for baseline in (b for b in BASELINES if b in methods):
+            base = {(r.get("family", ""), r["seed"]): r for r in by(baseline, "report")}
+            pairs = sorted(set(proposed) & set(base))
+            red = stats.paired_reductions_percent(
+                [proposed[s]["total_energy_J"] for s in pairs], [base[s]["total_energy_J"] for s in pairs])
+            worse = [list(s) for s, r in zip(pairs, red) if r < 0]
+            reductions[baseline] = {**stats.estimate(red).as_dict(), "per_seed": red,
+                                    "pairs": [list(s) for s in pairs], "proposed_worse_in": worse}
+    failed = [{k: r.get(k) for k in ("method", "power_policy", "seed", "family", "error")}
+              for r in results if r.get("status") != "ok"]
+    return {"table": table, "reductions": reductions, "failed": failed}
+
+
+def _fmt(e: dict, digits: int = 1) -> str:
+    if e["n"] == 0 or e["mean"] is None or math.isnan(e["mean"]):
+        return "-"
+    mean, med = e["mean"], e["median"]
+    fmt = (lambda v: f"{v:.{digits}f}") if abs(mean) < 1e4 else (lambda v: f"{v:.3g}")
+    if math.isnan(e["ci_low"]):
+        return f"{fmt(mean)} (med {fmt(med)})"
+    return f"{fmt(mean)} ± {fmt(e['ci_high'] - mean)} (med {fmt(med)})"
+
+
+def format_table(agg: dict, title: str, methods: Sequence[str] = METHODS) -> str:
+    widths = [34] + [30] * len(methods)
+    line = lambda cells: "".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()
+    out = [title, line(["metric (mean ± 95% CI, median)", *methods]),
+           "-" * (sum(widths[:1 + len(methods)]) - 4)]
+    for name, label, unit, policy in TABLE_ROWS:
+        digits = 0 if unit in ("", "Mb") else (2 if unit == "ms" else 1)
+        cells = [f"{label}" + (f" [{unit}]" if unit else "")]
+        cells += [_fmt(agg["table"][m][f"{name}@{policy}"], digits) for m in methods]
+        out.append(line(cells))
+    out.append(line(["reached goal (runs)", *[f"{agg['table'][m]['reached_goal']}/{agg['table'][m]['runs']}"
+                                            for m in methods]]))
+    for baseline, red in agg["reductions"].items():
+        worse = f"; proposed worse in {len(red['proposed_worse_in'])} run(s)" if red["proposed_worse_in"] else \
+            "; proposed better in every run"
+        if red["n"]:
+            ci = "" if math.isnan(red["ci_low"]) else f", 95% CI [{red['ci_low']:.1f}, {red['ci_high']:.1f}]"
+            out.append(f"total-energy reduction vs {baseline}: {red['mean']:.1f} %{ci}, "
+                       f"median {red['median']:.1f} % over {red['n']} paired seeds{worse}")
+    if agg["failed"]:
+        out.append(f"FAILED runs: {len(agg['failed'])}: " + "; ".join(
+            f"{f['method']}/{f['power_policy']}/seed {f['seed']}: {str(f['error']).splitlines()[0]}"
+            for f in agg["failed"][:5]))
+    return "\n".join(out)
+
+
+def write_outputs(out: Path, results: Sequence[dict], agg: dict, meta: dict) -> tuple[Path, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path = out / "compare.csv", out / "compare.json"
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=("family",) + CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        for r in results:
+            row = dict(r)
+            for q in ("median", "p95", "max"):
+                row[f"solve_ms_{q}"] = _field(r, f"solve_ms.{q}")
+            writer.writerow(row)
+    json_path.write_text(json.dumps({**meta, **agg, "runs": list(results)}, indent=2, default=str) + "\n")
+    return csv_path, json_path
