@@ -89,9 +89,15 @@ def no_leftover_processes():
     before = set(_children_of(os.getpid()))
     yield
     left = [pid for pid in _children_of(os.getpid()) if pid not in before]
+    names = {}
+    for pid in left:
+        try:
+            names[pid] = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode()[:200]
+        except OSError:
+            names[pid] = "?"
     for pid in left:
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
-    assert not left, f"processes left behind: {left}"
+    assert not left, f"processes left behind: {names}"

@@ -1,0 +1,178 @@
+"""compare / sweep / random families: arithmetic on fixed inputs, and real batches."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from orchestrator import compare, random_scenario, stats, sweep
+from orchestrator.batch import RunSpec, code_version, execute, parse_seeds, run_key
+from services.settings import Scenario
+
+
+def test_estimate_hand_computed():
+    e = stats.estimate([1.0, 2.0, 3.0, 4.0])
+    # mean 2.5, s = sqrt(5/3) = 1.29099, t_{0.975,3} = 3.18245: half width 2.05426
+    assert e.mean == 2.5 and e.median == 2.5
+    assert e.std == pytest.approx(1.290994, rel=1e-6)
+    assert (e.ci_low, e.ci_high) == pytest.approx((2.5 - 2.054260, 2.5 + 2.054260), rel=1e-5)
+    one = stats.estimate([7.0])
+    assert one.mean == 7.0 and math.isnan(one.ci_low)
+    assert stats.estimate([]).n == 0
+
+
+def test_paired_reduction_hand_computed():
+    red = stats.paired_reductions_percent([80.0, 90.0], [100.0, 100.0])
+    assert red == pytest.approx([20.0, 10.0])
+    e = stats.estimate(red)
+    # mean 15, s = 7.0711, t_{0.975,1} = 12.7062: half width 63.531
+    assert e.mean == pytest.approx(15.0)
+    assert e.ci_high - e.mean == pytest.approx(63.531, rel=1e-4)
+
+
+def _summary(method, policy, seed, total, lost=0.0):
+    return {"status": "ok", "method": method, "power_policy": policy, "seed": seed,
+            "total_energy_J": total, "motion_energy_J": total - 1.0, "comm_energy_J": 1.0,
+            "duration_s": 10.0, "final_buffer_Mb": 100.0, "drain_energy_J": 0.1,
+            "power_violations": 0, "nlos_tx_steps": 0, "collisions": 0, "cbf_interventions": 2,
+            "solve_ms": {"median": 5.0, "p95": 8.0, "max": 9.0}, "lost_Mb": lost,
+            "reached_goal": True}
+
+
+def test_aggregate_pairs_by_seed_and_flags_worse_runs():
+    results = []
+    for seed, (p_, m_, c_) in {1: (100.0, 200.0, 110.0), 2: (120.0, 150.0, 100.0), 3: (90.0, 300.0, 95.0)}.items():
+        results += [_summary("proposed", "report", seed, p_), _summary("motion_baseline", "report", seed, m_),
+                    _summary("comm_baseline", "report", seed, c_)]
+        results += [_summary(m, "clip", seed, 1.0, lost=10.0 * seed) for m in compare.METHODS]
+    results.append({"status": "failed", "method": "proposed", "power_policy": "clip", "seed": 9,
+                    "error": "service 'planner' stopped"})
+    agg = compare.aggregate(results)
+    red = agg["reductions"]
+    assert red["motion_baseline"]["per_seed"] == pytest.approx([50.0, 20.0, 70.0])
+    assert red["motion_baseline"]["mean"] == pytest.approx(140.0 / 3)
+    assert red["comm_baseline"]["per_seed"] == pytest.approx([100 / 11, -20.0, 100 * 5 / 95])
+    assert red["comm_baseline"]["proposed_worse_in"] == [["", 2]]
+    assert agg["table"]["proposed"]["lost_Mb@clip"]["mean"] == pytest.approx(20.0)
+    assert agg["table"]["proposed"]["total_energy_J@report"]["median"] == 100.0
+    assert len(agg["failed"]) == 1
+    text = compare.format_table(agg, "t")
+    assert "proposed worse in 1 run(s)" in text and "FAILED runs: 1" in text
+
+
+def test_seed_and_grid_parsing():
+    assert parse_seeds("1-3,7,5-6") == [1, 2, 3, 5, 6, 7]
+    for bad in ("", "3-1", "a", "-2"):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)
+    assert sweep.parse_grid("buffer.psi_Mbps=100,500,1000") == ("buffer.psi_Mbps", [100, 500, 1000])
+    assert sweep.parse_grid("robot.goal=[9, 5],[9, 6]") == ("robot.goal", [[9, 5], [9, 6]])
+    assert sweep.parse_grid("planner.method=proposed,comm_baseline")[1] == ["proposed", "comm_baseline"]
+    with pytest.raises(ValueError):
+        sweep.parse_grid("buffer.psi_Mbps")
+
+
+def test_run_key_depends_on_scenario_and_code():
+    v = code_version()
+    assert run_key({"seed": 1}, v) == run_key({"seed": 1}, v)
+    assert run_key({"seed": 1}, v) != run_key({"seed": 2}, v)
+    assert run_key({"seed": 1}, v) != run_key({"seed": 1}, "other-code")
+
+
+def test_random_family_is_valid_and_reproducible(tmp_path):
+    from services.channel.model import point_segment_distance
+    for seed in range(1, 21):
+        data = random_scenario.draw(seed)
+        assert data == random_scenario.draw(seed)
+        sc = random_scenario.write(seed, tmp_path / f"r{seed}.toml")
+        from orchestrator.scenario import load_scenario
+        assert load_scenario(tmp_path / f"r{seed}.toml")[0] == sc == Scenario.from_dict(data)
+        assert 3 <= len(sc.obstacles) <= 6
+        # Every obstacle's shadow lies on the reference path at some time (an NLOS region).
+        (sx, sy, _), (gx, gy) = sc.robot.start, sc.robot.goal
+        length = math.dist((sx, sy), (gx, gy))
+        v = sc.planner.reference_speed_mps
+        bs = sc.base_station.position
+        for o in sc.obstacles:
+            blocked = False
+            for k in range(int(length / v / 0.1)):
+                s = v * k * 0.1 / length
+                px, py = sx + s * (gx - sx), sy + s * (gy - sy)
+                ox, oy = o.position[0] + o.velocity[0] * k * 0.1, o.position[1] + o.velocity[1] * k * 0.1
+                blocked |= point_segment_distance(ox, oy, px, py, *bs) < o.radius_m
+            assert blocked, (seed, o)
+
+
+def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_processes):
+    path = short_scenario_file(duration=1.0)
+    out = tmp_path / "cmp"
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "compare", str(path), "--seeds", "1-2",
+                           "--methods", "proposed", "motion_baseline", "--jobs", "2", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = list(csv.DictReader(open(out / "compare.csv")))
+    assert len(rows) == 2 * 2 * 2  # methods x policies x seeds
+    assert {(r["method"], r["power_policy"], r["seed"]) for r in rows} == {
+        (m, p, s) for m in ("proposed", "motion_baseline") for p in ("report", "clip") for s in ("1", "2")}
+    data = json.loads((out / "compare.json").read_text())
+    red = data["reductions"]["motion_baseline"]
+    assert red["n"] == 2 and len(red["per_seed"]) == 2
+    by = {(r["method"], r["power_policy"], int(r["seed"])): float(r["total_energy_J"]) for r in rows}
+    for i, seed in enumerate(red["pairs"]):
+        s = seed[1]
+        assert red["per_seed"][i] == pytest.approx(
+            100 * (1 - by[("proposed", "report", s)] / by[("motion_baseline", "report", s)]))
+    assert "total-energy reduction vs motion_baseline" in proc.stdout
+    assert "runs" in proc.stderr  # the progress bar
+
+
+def test_interrupted_sweep_resumes_without_repeating_runs(short_scenario_file, tmp_path,
+                                                          no_leftover_processes):
+    path = short_scenario_file(duration=0.5)
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "orchestrator.cli", "sweep", str(path), "--grid",
+           "buffer.psi_Mbps=100,300,500,700", "--jobs", "1", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(list(out.rglob("summary.json"))) < 1:
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)          # Ctrl-C: the whole process group
+    proc.communicate(timeout=60)
+    finished = {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+    assert 1 <= len(finished) < 4
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for p, mtime in finished.items():
+        assert p.stat().st_mtime_ns == mtime     # not run again
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert sorted(float(r["buffer.psi_Mbps"]) for r in rows) == [100, 300, 500, 700]
+    assert sum(r["reused"] == "True" for r in rows) == len(finished)
+    assert f"{len(finished)} reused" in done.stdout
+
+
+@pytest.fixture
+def resource_tracker():
+    """multiprocessing's resource tracker lives as long as this interpreter once dask starts
+    it; start it before the leftover check takes its snapshot, so only our processes count."""
+    from multiprocessing import resource_tracker as rt
+    rt.ensure_running()
+
+
+def test_sweep_on_a_local_dask_cluster(short_scenario_file, tmp_path, resource_tracker,
+                                       no_leftover_processes):
+    from dask.distributed import LocalCluster
+    path = short_scenario_file(duration=0.3)
+    specs = sweep.plan(str(path), [("buffer.psi_Mbps", [100, 900])], ["proposed"], [1], tmp_path / "dask")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        results = execute(specs, cluster=cluster.scheduler_address)
+    assert [r["status"] for r in results] == ["ok", "ok"]
+    assert [r["psi_Mbps"] for r in results] == [100, 900]
