@@ -200,7 +200,7 @@ class Lockstep:
                 session.close()
         summary = metrics.summarize(sc, messages)
         summary["run_id"] = self.run_id
-        summary["rejected_messages"] = dict(self.rejected)
+        summary["rejected_messages"]["orchestrator"] = dict(self.rejected)
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return RunResult(summary, self.out_dir, trace_path, messages)
 

@@ -89,6 +89,10 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
     drain_time_s = final["buffer_Mb"] / ch.rate_max_Mbps if ch.rate_max_Mbps > 0 else math.inf
     drain = required_power_W(ch.rate_max_Mbps, expected_cnr, ch) * drain_time_s
 
+    last = steps[max(steps)]
+    rejected = {svc: dict(last[p.bus_stats(svc)]["rejected_by_topic"])
+                for svc in p.SERVICES if p.bus_stats(svc) in last}
+
     return {
         "scenario": scenario.name,
         "method": scenario.planner.method,
@@ -121,6 +125,7 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
         "solve_ms": _percentiles(solve),
         "qp_ms": _percentiles(qp),
         "deadline_misses": sum(1 for c in compute if c > DEADLINE_MS),
+        "rejected_messages": rejected,
     }
 
 

@@ -12,10 +12,18 @@ offset (the world's previous commands) are only required where step + offset >= 
 The same scheduler serves a component in its own process over Zenoh
 (services/runtime.py) and in the in-process runner (orchestrator/inprocess.py), so the
 two execute the same cycle.
+
+The scheduler is also the component's gate: ``offer_bytes`` decodes and validates a
+payload (services/protocol.py) and refuses a message outside the step window (older than
+the newest accepted step minus one, or newer than it plus one) or a second message for a
+(topic, step) it already holds. Refused messages are counted per topic and never reach
+the component; once every reaction of a step has fired, the scheduler publishes
+``<service>/bus/stats`` with the counts so far.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
@@ -44,7 +52,8 @@ class Component:
 
     @property
     def writes(self) -> tuple[str, ...]:
-        return tuple(t for r in self.reactions for t in r.outputs)
+        """What the component's reactions write, and the bus statistics its scheduler adds."""
+        return tuple(t for r in self.reactions for t in r.outputs) + (protocol.bus_stats(self.name),)
 
 
 class Scheduler:
@@ -59,10 +68,32 @@ class Scheduler:
         self._inputs: dict[tuple[str, int], dict] = {}
         self._fired: set[tuple[str, int]] = set()
         self._newest = -1
+        self.rejected: Counter = Counter()
+        self.last_rejection = ""
+        self._stats_topic = protocol.bus_stats(component.name)
+
+    def reject(self, topic: str, reason: str) -> list:
+        self.rejected[topic] += 1
+        self.last_rejection = f"{topic}: {reason}"
+        return []
+
+    def offer_bytes(self, topic: str, payload: bytes) -> list[tuple[str, dict]]:
+        """Decode, validate and offer one payload; a refused one is counted, never applied."""
+        try:
+            message = protocol.decode(topic, payload)
+        except protocol.ProtocolError as exc:
+            return self.reject(topic, str(exc))
+        return self.offer(topic, message)
 
     def offer(self, topic: str, message: dict) -> list[tuple[str, dict]]:
         """Take one validated message; return the messages to publish, in order."""
         step = message["step"]
+        if topic not in self.component.reads:
+            return self.reject(topic, "not an input of this service")
+        if not self._newest - 1 <= step <= self._newest + 1:
+            return self.reject(topic, f"step {step} outside the window around step {self._newest}")
+        if (topic, step) in self._inputs:
+            return self.reject(topic, f"a second message for step {step}")
         self._inputs[(topic, step)] = message
         if step > self._newest:
             self._newest = step
@@ -90,7 +121,12 @@ class Scheduler:
                 t_s = message["t_s"]
         self._fired.add((reaction.name, step))
         bodies = reaction.handler(step, inputs)
-        return [(topic, protocol.make(topic, step, t_s, bodies[topic])) for topic in reaction.outputs]
+        out = [(topic, protocol.make(topic, step, t_s, bodies[topic])) for topic in reaction.outputs]
+        if all((r.name, step) in self._fired for r in self.component.reactions):
+            out.append((self._stats_topic, protocol.make(self._stats_topic, step, t_s, {
+                "rejected_total": sum(self.rejected.values()),
+                "rejected_by_topic": sorted([t, n] for t, n in self.rejected.items())})))
+        return out
 
     def _prune(self) -> None:
         horizon = self._newest - self.KEEP_STEPS

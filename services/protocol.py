@@ -44,16 +44,29 @@ SAFETY_COMMAND = "safety/command"
 SAFETY_STATS = "safety/stats"
 CHANNEL_TX = "channel/tx"
 
+
+def bus_stats(service: str) -> str:
+    """Per-step receive statistics of a service (rejected messages), written by its scheduler."""
+    return f"{service}/bus/stats"
+
+
+WORLD_BUS_STATS = bus_stats("world")
+CHANNEL_BUS_STATS = bus_stats("channel")
+PLANNER_BUS_STATS = bus_stats("planner")
+SAFETY_BUS_STATS = bus_stats("safety")
+
 #: The order in which one step's messages are produced (each waits on the one before).
-CYCLE_ORDER = (TICK, WORLD_STATE, CHANNEL_LINK, PLANNER_COMMAND, PLANNER_STATS,
-               SAFETY_COMMAND, SAFETY_STATS, CHANNEL_TX)
+CYCLE_ORDER = (TICK, WORLD_STATE, WORLD_BUS_STATS, CHANNEL_LINK, PLANNER_COMMAND, PLANNER_STATS,
+               PLANNER_BUS_STATS, SAFETY_COMMAND, SAFETY_STATS, SAFETY_BUS_STATS, CHANNEL_TX,
+               CHANNEL_BUS_STATS)
 
 SERVICES = ("world", "channel", "planner", "safety")
 
 #: Who publishes what in every step (the orchestrator waits for all of these).
 PRODUCER = {WORLD_STATE: "world", CHANNEL_LINK: "channel", PLANNER_COMMAND: "planner",
             PLANNER_STATS: "planner", SAFETY_COMMAND: "safety", SAFETY_STATS: "safety",
-            CHANNEL_TX: "channel"}
+            CHANNEL_TX: "channel", WORLD_BUS_STATS: "world", CHANNEL_BUS_STATS: "channel",
+            PLANNER_BUS_STATS: "planner", SAFETY_BUS_STATS: "safety"}
 
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -176,6 +189,9 @@ SCHEMAS: dict[str, dict] = {
     SAFETY_COMMAND: {**COMMAND_FIELDS, "intervened": Bool(), "feasible": Bool(),
                      "min_barrier_m2": Num(-1e12, 1e12)},
     SAFETY_STATS: {"qp_ms": Num(0.0), "status": Str()},
+    **{bus_stats(svc): {"rejected_total": Int(0, 2**62),
+                        "rejected_by_topic": List(Tuple((Str(), Int(0, 2**62))), max_len=100)}
+       for svc in SERVICES},
     CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0),
                  "power_violation": Bool(), "rate_max_power_Mbps": Num(0.0)},
 }

@@ -21,7 +21,6 @@ import queue
 import signal
 import sys
 import time
-from collections import Counter
 
 import msgpack
 import zenoh
@@ -82,21 +81,15 @@ def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0
         publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
                       for topic in component.writes}
         token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
-        rejected: Counter = Counter()
         while True:
             topic, payload = inbox.get()
             if topic == _STOP:
                 break
-            try:
-                message = p.decode(topic, payload)
-            except p.ProtocolError as exc:
-                rejected[topic] += 1
-                print(f"{name}: rejected {exc}", file=sys.stderr, flush=True)
-                continue
-            for out_topic, out_message in scheduler.offer(topic, message):
+            for out_topic, out_message in scheduler.offer_bytes(topic, payload):
                 publishers[out_topic].put(p.encode(out_message))
-        if rejected:
-            print(f"{name}: rejected messages per topic: {dict(rejected)}", file=sys.stderr)
+        if scheduler.rejected:
+            print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)} "
+                  f"(last: {scheduler.last_rejection})", file=sys.stderr)
         token.undeclare()
         for sub in subscribers:
             sub.undeclare()

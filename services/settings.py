@@ -166,8 +166,23 @@ class PlannerSettings:
                                           "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
     blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "
                                         "prediction", lo=0.0, hi=2.0)
-    slack_weight: float = _f(1e4, "penalty on the slacks of the soft buffer, collision and "
-                                  "power constraints", lo=0.0, hi=1e12)
+    slack_weight: float = _f(1e4, "penalty per Mb on the slack of the soft buffer constraints "
+                                  "0 <= L <= L_max (the collision and power slacks have their "
+                                  "own weights)", lo=0.0, hi=1e12)
+    power_slack_weight: float = _f(1e3, "penalty per Gbps on the slack of the soft constraint "
+                                        "R <= R_max_P(E[gamma]); with R fixed at psi "
+                                        "(comm_baseline) it is what keeps the robot out of "
+                                        "shadows, so it trades detours against NLOS exposure",
+                                   lo=0.0, hi=1e12)
+    collision_slack_weight: float = _f(1e6, "penalty per m^2 on the slack of the soft obstacle "
+                                            "constraints |p - p_o|^2 >= r^2", lo=0.0, hi=1e12)
+    collision_margin_m: float = _f(0.1, "added to safety.r_safe_m in the planner's obstacle "
+                                        "constraints; matching safety.margin_m keeps the plan "
+                                        "out of the filter's inflated disc so that it rarely "
+                                        "has to intervene", lo=0.0, hi=2.0)
+    rate_deadband_Mbps: float = _f(1.0, "a planned rate below this is sent as 0 (the interior-"
+                                        "point solution of 'send nothing' is ~1e-5 Mbps, which "
+                                        "would count as sending)", lo=0.0, hi=1e4)
     max_iterations: int = _f(100, "solver iteration limit per step", lo=1, hi=10000)
     solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
                                        "with the warm start gives ~3 iterations per step)",

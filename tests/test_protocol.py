@@ -82,7 +82,7 @@ def test_scheduler_fires_once_when_all_inputs_are_there():
     calls = []
 
     class Echo(Component):
-        name = "echo"
+        name = "world"   # a real service name: its scheduler writes world/bus/stats
 
         def __init__(self):
             self.reactions = (Reaction("r", ((p.TICK, 0), (p.CHANNEL_TX, -1)), (p.SHUTDOWN,),
@@ -95,9 +95,21 @@ def test_scheduler_fires_once_when_all_inputs_are_there():
                                                     "tx_power_W": 0.0, "power_violation": False,
                                                     "rate_max_power_Mbps": 10.0})
     out = s.offer(p.TICK, tick(0))                   # step 0 needs no previous tx
-    assert [m["reason"] for _, m in out] == ["step 0"]
+    assert [t for t, _ in out] == [p.SHUTDOWN, p.WORLD_BUS_STATS]
+    assert out[0][1]["reason"] == "step 0"
     assert s.offer(p.TICK, tick(1)) == []            # waits for tx of step 0
     out = s.offer(p.CHANNEL_TX, tx(0))
-    assert [(t, m["step"], m["t_s"]) for t, m in out] == [(p.SHUTDOWN, 1, 0.1)]
+    assert [(t, m["step"], m["t_s"]) for t, m in out] == [(p.SHUTDOWN, 1, 0.1), (p.WORLD_BUS_STATS, 1, 0.1)]
     assert s.offer(p.TICK, tick(1)) == []            # a duplicate never fires twice
     assert calls == [(0, [p.TICK]), (1, [p.CHANNEL_TX, p.TICK])]
+    # Refused, counted, never applied: a duplicate, steps outside the window, junk bytes,
+    # a topic that is not an input.
+    assert s.offer(p.TICK, tick(5)) == [] and s.offer(p.TICK, tick(0)) == []
+    assert s.offer_bytes(p.TICK, b"\x00junk") == []
+    assert s.offer(p.WORLD_STATE, tick(2)) == []
+    assert dict(s.rejected) == {p.TICK: 4, p.WORLD_STATE: 1}
+    assert s.offer(p.CHANNEL_TX, tx(1)) == []
+    out = s.offer(p.TICK, tick(2))
+    assert out[-1][1]["rejected_total"] == 5
+    assert out[-1][1]["rejected_by_topic"] == [[p.TICK, 4], [p.WORLD_STATE, 1]]
+    assert calls[-1] == (2, [p.CHANNEL_TX, p.TICK])

@@ -1,0 +1,527 @@
+"""NMPC planner of Sec. IV-A/IV-B: motion and offloading rate over a receding horizon.
+
+Pure core: no bus, no serialisation. One ``NmpcPlanner`` builds its CasADi NLP once, and
+``make_step`` solves it for one 100 ms decision.
+
+Problem solved at step k (paper's symbols; j indexes the prediction, z_0 = z_k)
+--------------------------------------------------------------------------------
+    z_j = [x_j, y_j, theta_j, L_j],   u_j = [v_j, omega_j, R_j]
+
+    min  sum_{j=0}^{N-2} l_a,j + sum_{j=0}^{N-1} (l_u,j + l_z,j + l_g,j + delta P_T,j)
+         + l_z,N + l_g,N + w_s * (sum of slacks)
+    s.t. z_{j+1} = f(z_j, u_j):  x+ = x + v cos(theta) dt,  y+ = y + v sin(theta) dt,
+                                 theta+ = theta + omega dt,  L+ = L + (psi - R) dt
+         u_min <= u_j <= u_max                       (v, omega; R in [0, R_max_HW])
+         a_min dt <= u_j - u_{j-1} <= a_max dt,  j = 0..N-1, u_{-1} = u_prev (last command)
+         R_j <= R_max_P(E[gamma_j]) + s_P,j                            (soft)
+         -s_L,j <= L_j <= L_max + s_L,j,  j = 1..N                       (soft)
+         |p_j - c_o,j|^2 >= r_safe^2 - s_c,j,  j = 1..N, every obstacle o (soft)
+         x_min <= x_j <= x_max,  y_min <= y_j <= y_max,  j = 1..N        (hard)
+         s >= 0
+
+    l_a,j = (u_{j+1} - u_j)' W_a (u_{j+1} - u_j),   l_u,j = u_j' W u_j
+    l_z,j = (p_j - p_j^ref)' Q (p_j - p_j^ref),     l_z,N with Q_N
+    l_g,j = (p_j - p_f)' Q_g (p_j - p_f),           l_g,N with Q_g,N      (p = [x, y])
+
+Channel prediction (Sec. IV-B, MODEL.md)
+    E[H]_dB = C_PL - 10 eta log10(d),  d = max(|p_j - p_BS|, d_min)   (fading averages to 1)
+    gamma_dB = H_dB - sigma2_dBm                       (MODEL.md CNR decision)
+    gamma_dB,j = gamma_dB^NLOS + V_j (gamma_dB^LOS - gamma_dB^NLOS),   (blend in dB)
+    V_j = prod_o (1 - sigma(k_los (r_o + m - dist(c_o,j, segment[p_BS, p_j]))))
+    with sigma the logistic function, k_los = planner.los_sharpness_per_m, r_o the
+    obstacle's radius and m = planner.blocking_margin_m. Obstacles are predicted at
+    constant velocity: c_o,j = c_o + v_o j dt.
+    P_T,j = (2^(R_j/B) - 1) ln(5 p_BER) / (-1.5 gamma_j)                     [W]
+    R_max_P(gamma) = B log2(1 + (-1.5 gamma P_max) / ln(5 p_BER))
+
+Methods (Sec. V)
+    proposed:        R_j free, everything above.
+    comm_baseline:   R_j = psi fixed; delta P_T cost and the soft R_max_P constraint kept
+                     (the slack is what makes it feasible inside a shadow); the buffer is
+                     constant, so its constraints are left out.
+    motion_baseline: R_j = psi fixed; no communication cost and no communication or
+                     buffer constraints (the channel is not even evaluated).
+
+Interpretation decisions (besides MODEL.md's)
+- Reference path: the straight segment start -> goal, time-indexed from the mission start:
+  p_j^ref = start + min(v_ref (t_k + j dt), |goal - start|) * unit(goal - start). The
+  reference therefore keeps moving when the robot lags (e.g. after a detour).
+- l_a follows the paper's index range (j = 0..N-2: no cost on u_0 - u_prev); the rate
+  limit on u_0 - u_prev is a hard constraint.
+- The obstacle, buffer and workspace constraints apply from j = 1: z_0 is measured and
+  cannot be changed. R_max_P applies from j = 0 (u_0 is sent from z_0).
+- One slack per stage and constraint kind (shared by all obstacles of a stage), L1
+  penalty w_s = planner.slack_weight (an exact penalty: zero unless infeasible).
+- The workspace bound is widened only when the measured position is already outside
+  it (then the hard bound would make the problem infeasible by itself).
+
+Numerics (NOTES-solvers.md)
+- Scaled units inside the NLP: R in Gbps, buffer in Mb, power in W, slacks in the units of
+  their constraint (Gbps, Mb, m^2).
+- Power in the log domain: 1/gamma = exp(-gamma_dB ln10/10), 2^(R/B) - 1 = expm1(R ln2/B),
+  and R_max_P = (B/ln 2) softplus(gamma_dB ln10/10 + ln(P_max / c)) with
+  c = ln(5 p_BER)/(-1.5): no log of (2^(R/B) - 1), no overflow across 1e0..1e7 of CNR.
+- The logistic is written 0.5 (1 + tanh(x/2)): exp(-x) overflows for obstacles far from
+  the segment and would give NaN derivatives.
+- Ipopt with the exact Hessian; from the second step a primal-dual warm start from the
+  previous solution shifted by one stage, warm_start_init_point, small mu_init. Decision
+  vector and constraint rows are laid out stage by stage so the shift is a block copy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from services.settings import Scenario
+from services.types import Command, Observation
+
+_LN2 = math.log(2.0)
+_LN10_OVER_10 = math.log(10.0) / 10.0
+_NZ = 4                 # state z = [x, y, theta, L]
+_NOBS_PARAMS = 6        # per obstacle: x, y, vx, vy, blocking radius, active flag
+_SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is on the segment
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    """One decision: the command to apply and the plan it came from.
+
+    On a failed solve, ``command`` is the fallback (the previous plan's next input clipped
+    to the rate limits, or braking) and the plan fields show the solver's last iterate.
+    """
+    command: Command                            # first input u_0
+    plan_xy: tuple[tuple[float, float], ...]    # predicted positions, j = 0..N
+    plan_buffer_Mb: tuple[float, ...]           # predicted buffer, j = 0..N
+    plan_rate_Mbps: tuple[float, ...]           # planned rates, j = 0..N-1
+    solve_ms: float                             # wall-clock of the solver call only
+    iterations: int
+    status: str                                 # solver's return status
+    success: bool
+
+
+class NmpcPlanner:
+    """Receding-horizon planner for one scenario and one method (planner.method)."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        pl = scenario.planner
+        self.method = pl.method
+        self.N = pl.horizon
+        self.dt = scenario.dt_s
+        # Which parts of the problem exist for this method.
+        self.rate_is_free = self.method == "proposed"
+        self.has_comm = self.method in ("proposed", "comm_baseline")
+        self.has_buffer_constraints = self.method == "proposed"
+        self.n_obs = len(scenario.obstacles)
+        self.nu = 3 if self.rate_is_free else 2
+        # Slacks per stage block, in this order: power (u_j), buffer (L_{j+1}), collision.
+        self.n_slack = int(self.has_comm) + int(self.has_buffer_constraints) + int(self.n_obs > 0)
+        self.n_w_block = self.nu + _NZ + self.n_slack
+        self.n_g_block = (_NZ + self.nu + int(self.has_comm)
+                          + 2 * int(self.has_buffer_constraints) + self.n_obs)
+
+        ch, rb, buf = scenario.channel, scenario.robot, scenario.buffer
+        self.psi_Gbps = buf.psi_Mbps / 1000.0
+        self.rate_max_Gbps = ch.rate_max_Mbps / 1000.0
+        self.input_lo = np.array([rb.v_min_mps, -rb.omega_max_radps, 0.0])
+        self.input_hi = np.array([rb.v_max_mps, rb.omega_max_radps, self.rate_max_Gbps])
+        self.input_step = np.array([rb.accel_max_mps2, rb.alpha_max_radps2,
+                                    ch.rate_accel_max_Mbps2 / 1000.0]) * self.dt
+
+        start = np.array(rb.start[:2], dtype=float)
+        goal = np.array(rb.goal, dtype=float)
+        self._ref_start = start
+        self._goal = goal
+        path = goal - start
+        self._path_length_m = float(np.hypot(*path))
+        self._path_unit = path / self._path_length_m if self._path_length_m > 0 else np.zeros(2)
+
+        self._build_nlp()
+        self.reset()
+
+    # ------------------------------------------------------------------ public API
+    def reset(self) -> None:
+        """Forget the warm start (the next solve is cold)."""
+        # Primal-dual start (w, lam_x, lam_g) for the next solve, already shifted one stage.
+        self._guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # Input sequence of the last successful plan, shifted to the next step (fallback),
+        # and how many steps of it are left.
+        self._fallback_inputs: np.ndarray | None = None
+
+    def make_step(self, obs: Observation) -> PlannerOutput:
+        """Solve the NMPC at the observed state and return u_0 and the plan."""
+        params = self._parameters(obs)
+        lbx, ubx = self._variable_bounds(obs)
+        if self._guess is not None:
+            solver = self._solver_warm
+            x0, lam_x0, lam_g0 = self._guess
+        else:
+            solver = self._solver_cold
+            x0 = self._cold_guess(obs)
+            lam_x0 = np.zeros(self.n_w)
+            lam_g0 = np.zeros(self.n_g)
+        x0 = np.clip(x0, lbx, ubx)
+
+        t_start = time.perf_counter()
+        result = solver(x0=x0, lam_x0=lam_x0, lam_g0=lam_g0, lbx=lbx, ubx=ubx,
+                        lbg=self._lbg, ubg=self._ubg, p=params)
+        solve_ms = (time.perf_counter() - t_start) * 1000.0
+        stats = solver.stats()
+        success = bool(stats.get("success", False))
+        status = str(stats.get("return_status", "unknown"))
+        iterations = int(stats.get("iter_count", -1))
+
+        w = np.asarray(result["x"]).ravel()
+        lam_x = np.asarray(result["lam_x"]).ravel()
+        lam_g = np.asarray(result["lam_g"]).ravel()
+        finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
+                      and np.all(np.isfinite(lam_g)))
+        success = success and finite
+        blocks = w.reshape(self.N, self.n_w_block)
+        inputs = blocks[:, :self.nu]
+        states = blocks[:, self.nu:self.nu + _NZ]
+        z0 = self._initial_state(obs)
+        xy = np.vstack([z0[None, :2], states[:, :2]])
+        buffer_Mb = np.concatenate([[z0[3]], states[:, 3]])
+        # Ipopt relaxes bounds by ~1e-8 (bound_relax_factor): clip the reported rates so
+        # that a plan never shows e.g. -1e-5 Mbps.
+        rates_Mbps = (np.clip(inputs[:, 2], 0.0, self.rate_max_Gbps) * 1000.0
+                      if self.rate_is_free else np.full(self.N, self.scenario.buffer.psi_Mbps))
+        # Full predicted input sequence [v, omega, R_Mbps] (N x 3), for diagnostics and tests.
+        self.last_plan_inputs = np.column_stack([inputs[:, 0], inputs[:, 1], rates_Mbps])
+
+        if success:
+            u0 = inputs[0]
+            self._fallback_inputs = inputs[1:].copy()
+        elif self._fallback_inputs is not None and len(self._fallback_inputs) > 0:
+            # The last good plan's next input (clipped to the rate limits below).
+            u0 = self._fallback_inputs[0].copy()
+            self._fallback_inputs = self._fallback_inputs[1:]
+        else:
+            u0 = self._braking_input(obs)
+        if finite:
+            # Also after a failure (iteration limit): the iterate is usually close, and
+            # continuing from it converges over the next steps; a cold restart would
+            # need hundreds of iterations.
+            self._guess = (self._shift_primal(w), self._shift_blocks(lam_x, self.n_w_block),
+                           self._shift_blocks(lam_g, self.n_g_block))
+        elif self._guess is not None:
+            x_prev, lx_prev, lg_prev = self._guess
+            self._guess = (self._shift_primal(x_prev), self._shift_blocks(lx_prev, self.n_w_block),
+                           self._shift_blocks(lg_prev, self.n_g_block))
+
+        command = self._clipped_command(u0, obs)
+        return PlannerOutput(
+            command=command,
+            plan_xy=tuple((float(x), float(y)) for x, y in xy),
+            plan_buffer_Mb=tuple(float(v) for v in buffer_Mb),
+            plan_rate_Mbps=tuple(float(v) for v in rates_Mbps),
+            solve_ms=solve_ms,
+            iterations=iterations,
+            status=status,
+            success=success,
+        )
+
+    # ------------------------------------------------------------------ reference
+    def reference_positions(self, t_s: float) -> np.ndarray:
+        """Waypoints p_j^ref, j = 0..N, time-indexed from the mission start (N+1 x 2)."""
+        s = self.scenario.planner.reference_speed_mps * (t_s + self.dt * np.arange(self.N + 1))
+        s = np.clip(s, 0.0, self._path_length_m)
+        return self._ref_start[None, :] + s[:, None] * self._path_unit[None, :]
+
+    # ------------------------------------------------------------------ channel model
+    def _expected_cnr_dB(self, x, y, obstacle_centres, obstacle_params):
+        """E[gamma] in dB at (x, y): path loss blended LOS/NLOS by the smooth visibility."""
+        ch = self.scenario.channel
+        bs_x, bs_y = self.scenario.base_station.position
+        ex, ey = x - bs_x, y - bs_y
+        d2 = ca.fmax(ex * ex + ey * ey, ch.min_distance_m ** 2)
+        log10_d = 0.5 * ca.log10(d2)
+        los_dB = ch.los_C_dB - 10.0 * ch.los_eta * log10_d - ch.noise_dBm
+        nlos_dB = ch.nlos_C_dB - 10.0 * ch.nlos_eta * log10_d - ch.noise_dBm
+        visibility = 1.0
+        sharpness = self.scenario.planner.los_sharpness_per_m
+        for (cx, cy), (radius, active) in zip(obstacle_centres, obstacle_params):
+            # Distance from the obstacle centre to the segment BS -> robot (not the line:
+            # an obstacle behind the robot or behind the BS does not block).
+            wx, wy = cx - bs_x, cy - bs_y
+            t = ca.fmin(ca.fmax((wx * ex + wy * ey) / d2, 0.0), 1.0)
+            qx, qy = wx - t * ex, wy - t * ey
+            dist = ca.sqrt(qx * qx + qy * qy + _SEGMENT_EPS_M ** 2)
+            blocked = 0.5 * (1.0 + ca.tanh(0.5 * sharpness * (radius - dist)))
+            visibility = visibility * (1.0 - active * blocked)
+        return nlos_dB + visibility * (los_dB - nlos_dB)
+
+    def _power_constants(self):
+        ch = self.scenario.channel
+        # c = ln(5 p_BER) / (-1.5) > 0, so P_T = (2^(R/B) - 1) c / gamma.
+        c = math.log(5.0 * ch.p_ber) / -1.5
+        bandwidth_GHz = ch.bandwidth_MHz / 1000.0
+        return c, bandwidth_GHz
+
+    def _tx_power_W(self, rate_Gbps, cnr_dB):
+        c, bandwidth_GHz = self._power_constants()
+        return ca.expm1(_LN2 * rate_Gbps / bandwidth_GHz) * c * ca.exp(-_LN10_OVER_10 * cnr_dB)
+
+    def _rate_max_power_Gbps(self, cnr_dB):
+        c, bandwidth_GHz = self._power_constants()
+        s = _LN10_OVER_10 * cnr_dB + math.log(self.scenario.channel.p_max_W / c)
+        # softplus(s) = log(1 + e^s); s stays below ~30 here, so e^s cannot overflow.
+        return bandwidth_GHz / _LN2 * ca.log1p(ca.exp(s))
+
+    # ------------------------------------------------------------------ NLP
+    def _build_nlp(self) -> None:
+        sc, pl = self.scenario, self.scenario.planner
+        N, nu, dt, n_obs = self.N, self.nu, self.dt, self.n_obs
+        self.n_w = N * self.n_w_block
+        self.n_g = N * self.n_g_block
+        n_p = _NZ + 3 + 2 * (N + 1) + 2 + _NOBS_PARAMS * n_obs
+        w = ca.SX.sym("w", self.n_w)
+        p = ca.SX.sym("p", n_p)
+
+        # Parameter vector layout.
+        z_init = p[0:_NZ]
+        u_prev = p[_NZ:_NZ + 3]
+        off = _NZ + 3
+        ref = ca.reshape(p[off:off + 2 * (N + 1)], 2, N + 1)
+        off += 2 * (N + 1)
+        goal = p[off:off + 2]
+        off += 2
+        obstacles = [p[off + _NOBS_PARAMS * o: off + _NOBS_PARAMS * (o + 1)] for o in range(n_obs)]
+
+        def block(j):
+            return w[j * self.n_w_block:(j + 1) * self.n_w_block]
+
+        def full_input(u):  # R is a constant psi for the fixed-rate methods
+            return u if self.rate_is_free else ca.vertcat(u, self.psi_Gbps)
+
+        def obstacles_at(j):
+            centres = [(ob[0] + ob[2] * j * dt, ob[1] + ob[3] * j * dt) for ob in obstacles]
+            params = [(ob[4], ob[5]) for ob in obstacles]
+            return centres, params
+
+        W = np.array(pl.input_weights)[:nu]
+        Wa = np.array(pl.input_rate_weights)[:nu]
+        Q, QN = np.array(pl.reference_weights), np.array(pl.reference_terminal_weights)
+        Qg, QgN = np.array(pl.goal_weights), np.array(pl.goal_terminal_weights)
+        r_safe2 = (sc.safety.r_safe_m + pl.collision_margin_m) ** 2
+        psi_Mbps, L_max = sc.buffer.psi_Mbps, sc.buffer.max_Mb
+
+        def position_cost(pos, j, q_ref, q_goal):
+            e_ref = pos - ref[:, j]
+            e_goal = pos - goal
+            return (q_ref[0] * e_ref[0] ** 2 + q_ref[1] * e_ref[1] ** 2
+                    + q_goal[0] * e_goal[0] ** 2 + q_goal[1] * e_goal[1] ** 2)
+
+        cost = 0
+        rows = []
+        z = z_init
+        u_before = u_prev[:nu]
+        for j in range(N):
+            b = block(j)
+            u = b[0:nu]
+            z_next = b[nu:nu + _NZ]
+            slacks = b[nu + _NZ:]
+            v, omega = u[0], u[1]
+            rate = full_input(u)[2]
+            pos = z[0:2]
+
+            # Stage cost l_u + l_z + l_g (+ delta P_T) at j, l_a between u_{j-1} and u_j.
+            cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
+            if j >= 1:
+                du = u - u_before
+                cost += ca.sum1(Wa * du ** 2)
+
+            # Dynamics f(z_j, u_j).
+            f = ca.vertcat(z[0] + v * ca.cos(z[2]) * dt,
+                           z[1] + v * ca.sin(z[2]) * dt,
+                           z[2] + omega * dt,
+                           z[3] + (psi_Mbps - 1000.0 * rate) * dt)
+            rows.append(z_next - f)
+            rows.append(u - u_before)  # rate limit (bounds in lbg/ubg)
+
+            k = 0
+            if self.has_comm:
+                centres, params = obstacles_at(j)
+                cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
+                cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                s_pow = slacks[k]; k += 1
+                rows.append(rate - self._rate_max_power_Gbps(cnr_dB) - s_pow)   # <= 0
+                cost += pl.power_slack_weight * s_pow
+            if self.has_buffer_constraints:
+                s_buf = slacks[k]; k += 1
+                rows.append(z_next[3] + s_buf)          # >= 0
+                rows.append(z_next[3] - s_buf)          # <= L_max
+                cost += pl.slack_weight * s_buf
+            if n_obs > 0:
+                s_col = slacks[k]; k += 1
+                centres, _ = obstacles_at(j + 1)
+                for (cx, cy), ob in zip(centres, obstacles):
+                    # active = 0 (padding) turns the row into s_col >= 0.
+                    d2 = (z_next[0] - cx) ** 2 + (z_next[1] - cy) ** 2
+                    rows.append(ob[5] * (d2 - r_safe2) + s_col)   # >= 0
+                cost += pl.collision_slack_weight * s_col
+            z = z_next
+            u_before = u
+        cost += position_cost(z[0:2], N, QN, QgN)
+
+        g = ca.vertcat(*rows)
+        assert g.shape[0] == self.n_g
+
+        # Constant row bounds, one stage block repeated.
+        inf = np.inf
+        lbg_block = [0.0] * _NZ + list(-self.input_step[:nu])
+        ubg_block = [0.0] * _NZ + list(self.input_step[:nu])
+        if self.has_comm:
+            lbg_block += [-inf]; ubg_block += [0.0]
+        if self.has_buffer_constraints:
+            lbg_block += [0.0, -inf]; ubg_block += [inf, L_max]
+        lbg_block += [0.0] * n_obs; ubg_block += [inf] * n_obs
+        self._lbg = np.tile(lbg_block, N)
+        self._ubg = np.tile(ubg_block, N)
+
+        nlp = {"x": w, "p": p, "f": cost, "g": g}
+        self._nlp = nlp
+        base = {
+            "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+            "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
+            "ipopt.hessian_approximation": "exact", "ipopt.linear_solver": "mumps",
+            # The NLP is scaled by hand (Gbps, Mb, W). Ipopt's gradient-based scaling would
+            # divide the objective by ~100 (the slack penalties have large gradients), so
+            # that the motion terms fall below the tolerance: more iterations, worse plans.
+            "ipopt.nlp_scaling_method": "none",
+            "error_on_fail": False,
+        }
+        warm = dict(base)
+        warm.update({
+            "ipopt.max_iter": pl.max_iterations,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": pl.warm_start_mu_init,
+            "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_bound_frac": 1e-6,
+            "ipopt.warm_start_slack_bound_push": 1e-6,
+            "ipopt.warm_start_slack_bound_frac": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+        })
+        self._solver_cold = ca.nlpsol("nmpc_cold", "ipopt", nlp, base)
+        self._solver_warm = ca.nlpsol("nmpc_warm", "ipopt", nlp, warm)
+        self._n_p = n_p
+
+    # ------------------------------------------------------------------ numeric inputs
+    def _initial_state(self, obs: Observation) -> np.ndarray:
+        return np.array([obs.pose.x_m, obs.pose.y_m, obs.pose.theta_rad, obs.buffer_Mb])
+
+    def _previous_input(self, obs: Observation) -> np.ndarray:
+        lc = obs.last_command
+        return np.array([lc.v_mps, lc.omega_radps, lc.rate_Mbps / 1000.0])
+
+    def _parameters(self, obs: Observation) -> np.ndarray:
+        parts = [self._initial_state(obs), self._previous_input(obs),
+                 self.reference_positions(obs.t_s).ravel(), self._goal]
+        margin = self.scenario.planner.blocking_margin_m
+        obstacles = sorted(obs.obstacles, key=lambda o: (
+            (o.x_m - obs.pose.x_m) ** 2 + (o.y_m - obs.pose.y_m) ** 2, o.id))
+        # The NLP has one slot per scenario obstacle: keep the nearest, pad the rest
+        # with inactive slots (placed at the robot, but their rows are switched off).
+        obstacle_rows = []
+        for o in range(self.n_obs):
+            if o < len(obstacles):
+                ob = obstacles[o]
+                obstacle_rows.append([ob.x_m, ob.y_m, ob.vx_mps, ob.vy_mps,
+                                      ob.radius_m + margin, 1.0])
+            else:
+                obstacle_rows.append([obs.pose.x_m + 1e3, obs.pose.y_m, 0.0, 0.0, 0.0, 0.0])
+        parts.append(np.array(obstacle_rows, dtype=float).ravel())
+        return np.concatenate(parts)
+
+    def _variable_bounds(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        x_min, x_max, y_min, y_max = self.scenario.workspace
+        px, py = obs.pose.x_m, obs.pose.y_m
+        outside = max(x_min - px, px - x_max, y_min - py, py - y_max, 0.0)
+        if outside > 0.0:
+            # Already outside (e.g. after a safety intervention): widen the box by how far
+            # out it is plus the distance needed to stop, so the problem stays feasible.
+            v_prev = abs(obs.last_command.v_mps)
+            widen = outside + v_prev * self.dt + v_prev ** 2 / (2 * self.scenario.robot.accel_max_mps2)
+            x_min, x_max, y_min, y_max = x_min - widen, x_max + widen, y_min - widen, y_max + widen
+        inf = np.inf
+        lo = list(self.input_lo[:self.nu]) + [x_min, y_min, -inf, -inf] + [0.0] * self.n_slack
+        hi = list(self.input_hi[:self.nu]) + [x_max, y_max, inf, inf] + [inf] * self.n_slack
+        return np.tile(lo, self.N), np.tile(hi, self.N)
+
+    def _rollout(self, z0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """States z_1..z_N for an input sequence (numpy twin of f)."""
+        states = np.empty((len(inputs), _NZ))
+        z = z0.copy()
+        psi = self.scenario.buffer.psi_Mbps
+        for j, u in enumerate(inputs):
+            rate_Mbps = u[2] * 1000.0 if self.rate_is_free else psi
+            z = np.array([z[0] + u[0] * math.cos(z[2]) * self.dt,
+                          z[1] + u[0] * math.sin(z[2]) * self.dt,
+                          z[2] + u[1] * self.dt,
+                          z[3] + (psi - rate_Mbps) * self.dt])
+            states[j] = z
+        return states
+
+    def _cold_guess(self, obs: Observation) -> np.ndarray:
+        """Track the reference waypoints within the input and rate limits, keep the rate.
+
+        A dynamics-exact start near the likely solution: from a standing start Ipopt needs
+        far fewer iterations (and does not stall in the obstacle nonconvexity) from here.
+        """
+        u = np.clip(self._previous_input(obs), self.input_lo, self.input_hi)
+        u = np.array([u[0], u[1], u[2] if self.rate_is_free else self.psi_Gbps])
+        ref = self.reference_positions(obs.t_s)
+        z = self._initial_state(obs)
+        inputs = np.empty((self.N, self.nu))
+        for j in range(self.N):
+            # Head for the waypoint two steps ahead; slow down when pointing away from it.
+            tx, ty = ref[min(j + 2, self.N)] - z[:2]
+            heading_error = math.atan2(ty, tx) - z[2]
+            heading_error = math.atan2(math.sin(heading_error), math.cos(heading_error))
+            distance = math.hypot(tx, ty)
+            v_want = min(self.scenario.planner.reference_speed_mps, distance / (2 * self.dt))
+            v_want *= max(math.cos(heading_error), 0.0)
+            want = np.array([v_want, heading_error / self.dt, u[2]])
+            u = np.clip(want, u - self.input_step, u + self.input_step)
+            u = np.clip(u, self.input_lo, self.input_hi)
+            inputs[j] = u[:self.nu]
+            z = self._rollout(z, inputs[j:j + 1])[0]
+        states = self._rollout(self._initial_state(obs), inputs)
+        blocks = np.hstack([inputs, states, np.zeros((self.N, self.n_slack))])
+        return blocks.ravel()
+
+    def _shift_blocks(self, v: np.ndarray, size: int) -> np.ndarray:
+        blocks = v.reshape(self.N, size)
+        return np.vstack([blocks[1:], blocks[-1:]]).ravel()
+
+    def _shift_primal(self, w: np.ndarray) -> np.ndarray:
+        """Drop stage 0, repeat the last input and extend the state by one step of f."""
+        blocks = w.reshape(self.N, self.n_w_block).copy()
+        shifted = np.vstack([blocks[1:], blocks[-1:]])
+        last_u = blocks[-1, :self.nu]
+        last_z = blocks[-1, self.nu:self.nu + _NZ]
+        shifted[-1, self.nu:self.nu + _NZ] = self._rollout(last_z, last_u[None, :])[0]
+        return shifted.ravel()
+
+    def _braking_input(self, obs: Observation) -> np.ndarray:
+        """Decelerate and stop turning as fast as allowed; keep the previous rate."""
+        u_prev = self._previous_input(obs)
+        return np.array([0.0, 0.0, u_prev[2]])[:self.nu]
+
+    def _clipped_command(self, u0: np.ndarray, obs: Observation) -> Command:
+        """u_0 within the bounds and within one rate-limit step of the last command."""
+        u_prev = self._previous_input(obs)
+        u = np.array([u0[0], u0[1], u0[2] if self.rate_is_free else self.psi_Gbps])
+        lo = np.maximum(self.input_lo, u_prev - self.input_step)
+        hi = np.minimum(self.input_hi, u_prev + self.input_step)
+        # An empty interval (previous input out of bounds) resolves to the bounds.
+        if self.rate_is_free and u[2] * 1000.0 < self.scenario.planner.rate_deadband_Mbps:
+            u[2] = 0.0
+        u = np.clip(np.clip(u, lo, np.maximum(lo, hi)), self.input_lo, self.input_hi)
+        rate_Mbps = float(u[2] * 1000.0) if self.rate_is_free else self.scenario.buffer.psi_Mbps
+        return Command(v_mps=float(u[0]), omega_radps=float(u[1]), rate_Mbps=rate_Mbps)
