@@ -4,7 +4,8 @@
     cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
 
 Exit codes: 0 success, 1 the run failed (a service died or timed out), 2 bad input
-(scenario file, override), nothing written.
+(scenario file, override), nothing written, 130 interrupted (SIGINT/SIGTERM; the trace is
+closed and readable).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 from services import protocol as p
 from services.settings import ScenarioError
 
-EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> None:
@@ -62,7 +63,7 @@ def cmd_run(args) -> int:
         print(f"cosim run: --run-id: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     from orchestrator import metrics
-    from orchestrator.lockstep import Lockstep, RunError, format_progress
+    from orchestrator.lockstep import Lockstep, RunError, RunInterrupted, format_progress
     out = Path(args.out) if args.out else Path("runs") / (
         f"{scenario.name}-{scenario.planner.method}-s{scenario.seed}")
     text = Path(args.scenario).read_text(encoding="utf-8")
@@ -70,10 +71,16 @@ def cmd_run(args) -> int:
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
                           spawn_services=not args.external_services).run()
+    except RunInterrupted as exc:
+        print(f"\ncosim run: {exc}; the trace is closed and readable: {out / 'trace.mcap'} "
+              f"(fault record {out / 'fault.json'})", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except RunError as exc:
         if progress and sys.stderr.isatty():
             print(file=sys.stderr)
         print(f"cosim run: failed: {exc}", file=sys.stderr)
+        print(f"cosim run: the robot was commanded to stop; everything recorded before the fault "
+              f"is in {out / 'trace.mcap'}; fault record {out / 'fault.json'}", file=sys.stderr)
         return EXIT_RUN_FAILED
     if progress and sys.stderr.isatty():
         print(file=sys.stderr)

@@ -46,7 +46,56 @@ from services.settings import Scenario
 
 
 class RunError(RuntimeError):
-    """The run could not complete; the message names the service and the step."""
+    """The run could not complete; the message names the service and the step.
+
+    ``kind``: "died" (a service process or its liveliness token is gone), "timeout" (no
+    answer within step_timeout_s), "startup" (not ready in time), "interrupted" (SIGINT or
+    SIGTERM to the orchestrator).
+    """
+
+    def __init__(self, message: str, service: str = "", step: int | None = None,
+                 kind: str = "fault"):
+        super().__init__(message)
+        self.service, self.step, self.kind = service, step, kind
+
+
+class RunInterrupted(RunError):
+    pass
+
+
+class _Interrupts:
+    """SIGINT/SIGTERM: the first ends the run cleanly (RunInterrupted raised in the main
+    thread, so the finally-blocks close the trace and stop the services); a second one
+    forces the exit at once (SIGKILL to the services, exit code 130)."""
+
+    def __init__(self, run: "Lockstep"):
+        self.run = run
+        self.count = 0
+        self.previous: dict = {}
+
+    def _handle(self, signum, _frame):
+        self.count += 1
+        if self.count > 1:
+            for proc in self.run.procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+            print("cosim: second interrupt: forced exit", file=sys.stderr, flush=True)
+            os._exit(130)
+        name = signal.Signals(signum).name
+        raise RunInterrupted(f"interrupted by {name} at step {self.run.current_step}",
+                             service="orchestrator", step=self.run.current_step, kind="interrupted")
+
+    def __enter__(self):
+        import threading
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        return False
 
 
 @dataclass
@@ -91,6 +140,8 @@ class Lockstep:
         self.spawn_services = spawn_services
         self.procs: dict[str, subprocess.Popen] = {}
         self.rejected: dict[str, int] = {}
+        self.current_step: int | None = None
+        self._partial: dict[str, dict] = {}   # messages of the step in progress
 
     # ------------------------------------------------------------------ processes
     def _start_services(self, endpoint: str) -> None:
@@ -122,7 +173,8 @@ class Lockstep:
         tail = _log_tail(self.out_dir / "logs" / f"{name}.log")
         return RunError(f"service '{name}' stopped {when}"
                         + (f" (exit code {code})" if code is not None else "")
-                        + (f"; last lines of logs/{name}.log:\n{tail}" if tail else ""))
+                        + (f"; last lines of logs/{name}.log:\n{tail}" if tail else ""),
+                        service=name, step=step, kind="died")
 
     def _stop_services(self, session: zenoh.Session | None) -> None:
         if session is not None:
@@ -150,14 +202,21 @@ class Lockstep:
 
     # ------------------------------------------------------------------ the run
     def run(self) -> RunResult:
+        with _Interrupts(self):
+            return self._run()
+
+    def _run(self) -> RunResult:
         sc = self.scenario
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        for stale in ("summary.json", "fault.json"):
+            (self.out_dir / stale).unlink(missing_ok=True)
         port = self.port or free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         inbox: queue.Queue = queue.Queue()
         session = recorder = None
         messages: list[tuple[str, dict]] = []
         trace_path = self.out_dir / "trace.mcap"
+        fault: RunError | None = None
         try:
             session = zenoh.open(zenoh_config("router", listen=[endpoint]))
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
@@ -172,27 +231,34 @@ class Lockstep:
                 lambda s: inbox.put(("alive", p.service_of_liveliness(self.run_id, str(s.key_expr)),
                                      s.kind == zenoh.SampleKind.PUT)),
                 history=True)
+            recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
+                                {"endpoint": endpoint, "command": " ".join(sys.argv)})
             if self.spawn_services:
                 self._start_services(endpoint)
             else:
                 print(f"waiting for services: cosim service NAME --run-id {self.run_id} "
                       f"--endpoint {endpoint}", file=sys.stderr, flush=True)
             self._wait_ready(inbox)
-            recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
-                                {"endpoint": endpoint, "command": " ".join(sys.argv)})
             for step in range(sc.max_steps + 1):
+                self.current_step = step
                 produced = self._step(session, inbox, step)
                 for topic in p.CYCLE_ORDER:
                     recorder.write(topic, produced[topic])
                     messages.append((topic, produced[topic]))
                 recorder.write(p.ORCHESTRATOR_STATS, produced[p.ORCHESTRATOR_STATS])
                 recorder.flush()
+                self._partial = {}
                 if self.progress:
                     self.progress(step, produced)
                 if metrics.at_goal(sc, produced[p.WORLD_STATE]):
                     break
             del queryable, subscriber, liveliness
+        except RunError as exc:
+            fault = exc
+            raise
         finally:
+            if fault is not None:
+                self._record_fault(session, recorder, fault)
             self._stop_services(session)
             if recorder is not None:
                 recorder.close()
@@ -200,9 +266,33 @@ class Lockstep:
                 session.close()
         summary = metrics.summarize(sc, messages)
         summary["run_id"] = self.run_id
+        summary["status"] = "ok"
         summary["rejected_messages"]["orchestrator"] = dict(self.rejected)
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return RunResult(summary, self.out_dir, trace_path, messages)
+
+    def _record_fault(self, session, recorder: Recorder | None, fault: RunError) -> None:
+        """Stop the robot, keep every message received so far, and say what happened."""
+        step = fault.step if fault.step is not None else 0
+        record = {"kind": fault.kind, "service": fault.service, "step": fault.step,
+                  "reason": str(fault), "run_id": self.run_id,
+                  "received_topics_of_step": sorted(self._partial)}
+        stop = p.make(p.FAULT, step, step * self.scenario.dt_s,
+                      {"service": fault.service or "", "kind": fault.kind,
+                       "reason": str(fault)[:4000], "stop": True})
+        if session is not None:
+            try:
+                session.put(p.key(self.run_id, p.FAULT), p.encode(stop),
+                            encoding=zenoh.Encoding(p.ENCODING))
+            except Exception:  # noqa: BLE001 - the fault record below matters more
+                pass
+        if recorder is not None:
+            for topic in p.CYCLE_ORDER:   # the step in progress, as far as it got
+                if topic in self._partial:
+                    recorder.write(topic, self._partial[topic])
+            recorder.write(p.FAULT, stop)
+            recorder.add_metadata("fault", {k: str(v) for k, v in record.items()})
+        (self.out_dir / "fault.json").write_text(json.dumps(record, indent=2) + "\n")
 
     def _wait_ready(self, inbox: queue.Queue) -> None:
         deadline = time.monotonic() + self.scenario.orchestrator.startup_timeout_s
@@ -216,7 +306,7 @@ class Lockstep:
                 missing = ", ".join(sorted(set(p.SERVICES) - ready))
                 raise RunError(f"service(s) {missing} not ready within "
                                f"{self.scenario.orchestrator.startup_timeout_s:.0f} s "
-                               f"(see {self.out_dir / 'logs'})")
+                               f"(see {self.out_dir / 'logs'})", service=missing, kind="startup")
             try:
                 kind, *rest = inbox.get(timeout=min(remaining, 0.2))
             except queue.Empty:
@@ -234,15 +324,24 @@ class Lockstep:
         pending = {p.TICK, *p.PRODUCER}
         produced: dict[str, dict] = {}
         deadline = t0 + sc.orchestrator.step_timeout_s
+        warn_at = t0 + sc.orchestrator.step_warn_s
         while pending:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
+            now = time.perf_counter()
+            late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
+            if now >= deadline:
                 raise RunError(f"service(s) {', '.join(late)} did not answer step {step} within "
                                f"{sc.orchestrator.step_timeout_s:g} s (missing: "
-                               f"{', '.join(sorted(pending))})")
+                               f"{', '.join(sorted(pending))})", service=", ".join(late), step=step,
+                               kind="timeout")
+            if warn_at is not None and now >= warn_at:
+                # The ladder: warn once, then fault at step_timeout_s.
+                print(f"\ncosim: warning: step {step}: still waiting for {', '.join(late)} after "
+                      f"{sc.orchestrator.step_warn_s:g} s (fault at {sc.orchestrator.step_timeout_s:g} s)",
+                      file=sys.stderr, flush=True)
+                warn_at = None
+            wake = deadline if warn_at is None else min(deadline, warn_at)
             try:
-                kind, *rest = inbox.get(timeout=min(remaining, 0.2))
+                kind, *rest = inbox.get(timeout=max(0.001, min(wake - now, 0.2)))
             except queue.Empty:
                 dead = self._dead_service()
                 if dead:
@@ -255,7 +354,7 @@ class Lockstep:
                 continue
             keyexpr, payload = rest
             topic = p.topic_of(self.run_id, keyexpr)
-            if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS):
+            if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT):
                 continue
             try:
                 message = p.decode(topic, payload)
@@ -266,6 +365,7 @@ class Lockstep:
                 self.rejected[topic] = self.rejected.get(topic, 0) + 1
                 continue
             produced[topic] = message
+            self._partial[topic] = message
             pending.discard(topic)
         cycle_ms = (time.perf_counter() - t0) * 1e3
         compute_ms = produced[p.PLANNER_STATS]["solve_ms"] + produced[p.SAFETY_STATS]["qp_ms"]

@@ -97,6 +97,9 @@ class Recorder:
                                  sequence=self._sequence)
         self.count += 1
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+
     def flush(self) -> None:
         self._writer.flush()
 

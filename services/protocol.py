@@ -35,6 +35,7 @@ ROOT = "cosim"
 # ----------------------------------------------------------------------------- topics
 TICK = "orchestrator/tick"
 SHUTDOWN = "orchestrator/shutdown"
+FAULT = "orchestrator/fault"
 ORCHESTRATOR_STATS = "orchestrator/stats"
 WORLD_STATE = "world/state"
 CHANNEL_LINK = "channel/link"
@@ -168,6 +169,8 @@ COMMAND_FIELDS = {"v_mps": Num(-100.0, 100.0), "omega_radps": Num(-100.0, 100.0)
 SCHEMAS: dict[str, dict] = {
     TICK: {},
     SHUTDOWN: {"reason": Str()},
+    # The run is ending on a fault: actuators stop (v = omega = 0, no transmission).
+    FAULT: {"service": Str(), "kind": Str(), "reason": Str(max_len=4000), "stop": Bool()},
     ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0)},
     WORLD_STATE: {
         "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-1e6, 1e6)}),

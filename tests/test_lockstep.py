@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -148,3 +149,42 @@ def test_services_started_by_hand(short_scenario_file, tmp_path, no_leftover_pro
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupting_cosim_run_leaves_a_readable_trace_and_no_process(short_scenario_file, tmp_path,
+                                                                       sig, no_leftover_processes):
+    path = short_scenario_file(duration=30.0)
+    out = tmp_path / "int"
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    trace = out / "trace.mcap"
+    deadline = time.monotonic() + 120
+    # Wait until a few steps are on disk (the writer flushes every step).
+    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
+        time.sleep(0.05)
+    children = [c for c in _descendants(proc.pid)]
+    assert len(children) >= 4
+    proc.send_signal(sig)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted by" in err and "readable" in err
+    steps = sorted({m["step"] for _, _, m in read_messages(trace)})
+    assert steps and steps == list(range(steps[-1] + 1))
+    fault = json.loads((out / "fault.json").read_text())
+    assert fault["kind"] == "interrupted"
+    for pid in children:
+        assert not _alive(pid), pid
+
+
+def _descendants(pid):
+    from tests.conftest import _children_of
+    return _children_of(pid)
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
