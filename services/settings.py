@@ -115,8 +115,40 @@ class ObstacleSettings:
 
 @dataclass(frozen=True, kw_only=True)
 class ChannelSettings:
-    """28 GHz link: slope-intercept path loss, Rician fading, MQAM power (MODEL.md)."""
-    kind: str = _f("model", "channel source", choices=("model",))
+    """28 GHz link: slope-intercept path loss, Rician fading, MQAM power (MODEL.md).
+
+    ``kind = "trace"`` replaces the modelled link by a measured one (docs/traces.md,
+    services/channel/trace.py); the power model (bandwidth, noise, p_ber, p_max, limits)
+    stays in force either way.
+    """
+    kind: str = _f("model", "channel source: 'model' (path loss + Rician fading) or 'trace' "
+                            "(a measured channel from channel.trace, docs/traces.md)",
+                   choices=("model", "trace"))
+    trace: str = _f("", "trace file when kind = 'trace': a CSV of docs/traces.md or a run's "
+                        "trace.mcap; a relative path is relative to the scenario file's "
+                        "directory (made absolute when the scenario is loaded)")
+    trace_mode: str = _f("cnr", "what the trace holds: 'cnr' (t_s, cnr_dB), 'excess_loss' "
+                                "(t_s, excess_loss_dB added to the modelled LOS path loss at "
+                                "the robot's distance) or 'map' (x_m, y_m, gain_dB on a grid)",
+                         choices=("cnr", "excess_loss", "map"))
+    trace_end: str = _f("hold", "a time series outside its time span: 'hold' the first/last "
+                                "sample, 'loop' (period = last t_s - first t_s) or 'error' "
+                                "(the run is refused unless the trace covers it)",
+                        choices=("hold", "loop", "error"))
+    trace_offset_s: float = _f(0.0, "trace time at simulated time 0: step k reads the trace at "
+                                    "t = k dt_s + trace_offset_s", lo=-1e6, hi=1e6)
+    trace_los_threshold_dB: float = _f(10.0, "without a los column: the link counts as LOS when "
+                                             "its gain is at most this far below the modelled "
+                                             "LOS path gain at the robot's distance (in "
+                                             "excess_loss mode: excess loss <= this)",
+                                       lo=0.0, hi=300.0)
+    trace_obstacles_block: bool = _f(False, "excess_loss mode: true adds the excess loss to the "
+                                            "modelled LOS/NLOS path loss (the scenario's "
+                                            "obstacles still shadow the link); false adds it "
+                                            "to the LOS path loss only")
+    trace_sha256: str = _f("", "SHA-256 of the trace file, filled in when the scenario is "
+                               "loaded (pins the trace in the recorded scenario and the run "
+                               "key); a value given here must match the file")
     power_policy: str = _f("report", "'report': send the commanded rate and count the power "
                                      "above p_max_W as a violation (the paper's convention); "
                                      "'clip': send at most R_max_P(gamma)",
@@ -137,6 +169,12 @@ class ChannelSettings:
     nlos_C_dB: float = _f(-25.0, "NLOS intercept C_PL", lo=-200.0, hi=200.0)
     nlos_eta: float = _f(5.76, "NLOS path-loss exponent eta", lo=0.0, hi=20.0)
     nlos_K_dB: float = _f(7.0, "NLOS Rician factor K", lo=-50.0, hi=50.0)
+
+    def __post_init__(self):
+        if self.kind == "trace" and not self.trace.strip():
+            raise ScenarioError("channel.trace", self.trace,
+                                "required when channel.kind = 'trace' (a trace file, "
+                                "docs/traces.md)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -217,8 +255,10 @@ class SafetySettings:
 
 @dataclass(frozen=True, kw_only=True)
 class OrchestratorSettings:
-    step_timeout_s: float = _f(30.0, "a service that has not answered a step within this "
-                                     "wall-clock time ends the run", lo=0.01, hi=3600.0)
+    step_warn_s: float = _f(2.0, "a warning names the services that have not answered a step "
+                                 "after this wall-clock time", lo=0.001, hi=3600.0)
+    step_timeout_s: float = _f(15.0, "a service that has not answered a step within this "
+                                     "wall-clock time ends the run (fault)", lo=0.01, hi=3600.0)
     startup_timeout_s: float = _f(120.0, "time allowed for all services to become ready",
                                   lo=0.1, hi=3600.0)
 
