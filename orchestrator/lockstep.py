@@ -156,7 +156,8 @@ class Lockstep:
             self.procs[name] = subprocess.Popen(
                 [sys.executable, "-m", f"services.{name}", "--run-id", self.run_id,
                  "--endpoint", endpoint,
-                 "--startup-timeout-s", str(self.scenario.orchestrator.startup_timeout_s)],
+                 "--startup-timeout-s", str(self.scenario.orchestrator.startup_timeout_s),
+                 "--parent-pid", str(os.getpid())],
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
             log.close()
 
@@ -231,6 +232,8 @@ class Lockstep:
                 lambda s: inbox.put(("alive", p.service_of_liveliness(self.run_id, str(s.key_expr)),
                                      s.kind == zenoh.SampleKind.PUT)),
                 history=True)
+            orchestrator_token = session.liveliness().declare_token(
+                p.liveliness_key(self.run_id, "orchestrator"))
             recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
                                 {"endpoint": endpoint, "command": " ".join(sys.argv)})
             if self.spawn_services:
@@ -252,7 +255,7 @@ class Lockstep:
                     self.progress(step, produced)
                 if metrics.at_goal(sc, produced[p.WORLD_STATE]):
                     break
-            del queryable, subscriber, liveliness
+            del queryable, subscriber, liveliness, orchestrator_token
         except RunError as exc:
             fault = exc
             raise
@@ -311,7 +314,7 @@ class Lockstep:
                 kind, *rest = inbox.get(timeout=min(remaining, 0.2))
             except queue.Empty:
                 continue
-            if kind == "alive":
+            if kind == "alive" and rest[0] in p.SERVICES:
                 name, present = rest
                 (ready.add if present else ready.discard)(name)
 
@@ -349,7 +352,7 @@ class Lockstep:
                 continue
             if kind == "alive":
                 name, present = rest
-                if not present:
+                if not present and name in p.SERVICES:
                     raise self._died(name, step)
                 continue
             keyexpr, payload = rest

@@ -121,3 +121,48 @@ def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tu
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     with open(path, "rb") as f:
         return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+
+
+def recover(src: str | Path, dst: str | Path) -> dict:
+    """Rebuild a readable MCAP from a file whose writer was killed.
+
+    A killed writer leaves no summary section, and its last chunk may be cut off, so the
+    file cannot be opened with ``make_reader``. Its records are read in order with the
+    non-seeking stream reader (chunks are decompressed into their records); every intact
+    schema, channel, message and metadata record is written to a new, finished file, and
+    reading stops at the first truncated or corrupt record.
+    Returns counts: messages, metadata, and whether the end of the input was clean.
+    """
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    src, dst = Path(src), Path(dst)
+    if src.resolve() == dst.resolve():
+        raise ValueError("write the recovered trace to another file")
+    counts = {"messages": 0, "metadata": 0, "clean_end": True, "error": ""}
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        writer = Writer(fout, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="mmwave-cosim recover")
+        try:
+            for record in StreamReader(fin, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    channel_ids[record.id] = writer.register_channel(
+                        record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
+                        dict(record.metadata))
+                elif isinstance(record, Message) and record.channel_id in channel_ids:
+                    writer.add_message(channel_ids[record.channel_id], log_time=record.log_time,
+                                       data=record.data, publish_time=record.publish_time,
+                                       sequence=record.sequence)
+                    counts["messages"] += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    counts["metadata"] += 1
+        except Exception as exc:  # noqa: BLE001 - a truncated tail is what we are here for
+            counts["clean_end"] = False
+            counts["error"] = f"{type(exc).__name__}: {exc}"[:300]
+        writer.finish()
+    return counts

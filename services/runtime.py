@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import os
 import queue
 import signal
 import sys
@@ -57,7 +58,8 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Sce
                        f"within {timeout_s:.0f} s")
 
 
-def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0) -> int:
+def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0,
+          parent_pid: int | None = None) -> int:
     inbox: queue.Queue = queue.Queue()
 
     def stop(_signum, _frame):
@@ -80,9 +82,22 @@ def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0
         encoding = zenoh.Encoding(p.ENCODING)
         publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
                       for topic in component.writes}
+        # Leave when the orchestrator is gone (killed, or its host lost): its liveliness
+        # token disappears, and nobody else will ever tick this run again.
+        watch = session.liveliness().declare_subscriber(
+            p.liveliness_key(run_id, "orchestrator"),
+            lambda s: inbox.put((_STOP, b"orchestrator gone"))
+            if s.kind == zenoh.SampleKind.DELETE else None)
         token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
         while True:
-            topic, payload = inbox.get()
+            try:
+                topic, payload = inbox.get(timeout=0.5)
+            except queue.Empty:
+                # Started by an orchestrator that has died (SIGKILL): we were re-parented.
+                if parent_pid is not None and os.getppid() != parent_pid:
+                    print(f"{name}: orchestrator (pid {parent_pid}) is gone; leaving", file=sys.stderr)
+                    break
+                continue
             if topic == _STOP:
                 break
             for out_topic, out_message in scheduler.offer_bytes(topic, payload):
@@ -91,6 +106,7 @@ def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0
             print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)} "
                   f"(last: {scheduler.last_rejection})", file=sys.stderr)
         token.undeclare()
+        watch.undeclare()
         for sub in subscribers:
             sub.undeclare()
         return 0
@@ -109,10 +125,12 @@ def main(name: str, argv: list[str] | None = None) -> int:
                         help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--startup-timeout-s", type=float, default=60.0,
                         help="how long to wait for the orchestrator's scenario (default 60)")
+    parser.add_argument("--parent-pid", type=int, default=None,
+                        help="leave when this process (the orchestrator that started us) is gone")
     args = parser.parse_args(argv)
     try:
         p.check_run_id(args.run_id)
-        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s)
+        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s, args.parent_pid)
     except (TimeoutError, p.ProtocolError) as exc:
         print(f"cosim service {name}: {exc}", file=sys.stderr)
         return 1

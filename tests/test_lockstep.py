@@ -188,3 +188,34 @@ def _alive(pid):
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenario_file, tmp_path,
+                                                                   no_leftover_processes):
+    """SIGKILL to `cosim run`: the services notice (liveliness) and exit; `cosim trace recover`
+    rebuilds a readable MCAP with every intact message."""
+    from orchestrator.recorder import recover
+    path = short_scenario_file(duration=30.0)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out),
+                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    trace = out / "trace.mcap"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
+        time.sleep(0.05)
+    services = _descendants(proc.pid)
+    proc.kill()
+    proc.wait()
+    with pytest.raises(Exception):
+        list(read_messages(trace))          # no summary section: not readable as it is
+    counts = recover(trace, tmp_path / "recovered.mcap")
+    assert counts["messages"] > 0 and counts["metadata"] >= 2
+    msgs = list(read_messages(tmp_path / "recovered.mcap"))
+    assert len(msgs) == counts["messages"]
+    steps = sorted({m["step"] for _, _, m in msgs})
+    assert steps == list(range(steps[-1] + 1))
+    assert read_metadata(tmp_path / "recovered.mcap")["scenario"]["toml"] == path.read_text()
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(pid) for pid in services):
+        time.sleep(0.1)
+    assert not [pid for pid in services if _alive(pid)], "services outlived their orchestrator"
