@@ -212,6 +212,19 @@ def cmd_sweep(args) -> int:
     return EXIT_RUN_FAILED if failed else EXIT_OK
 
 
+def cmd_plot(args) -> int:
+    from orchestrator.plots import plot_directory
+    try:
+        paths = plot_directory(Path(args.directory), all_seeds=args.all_seeds, method=args.method,
+                               times_s=args.times)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"cosim plot: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for path in paths:
+        print(path)
+    return EXIT_OK
+
+
 def cmd_service(args, rest: list[str]) -> int:
     from services.runtime import main as service_main
     return service_main(args.name, rest)
@@ -279,6 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run on an existing Dask distributed scheduler instead of a local pool")
     sw.add_argument("--out", help="output directory (default runs/sweep-<name>)")
     sw.set_defaults(func=cmd_sweep)
+
+    plot = sub.add_parser("plot", help="the paper's figures (PNG) from the traces of a run, compare or sweep",
+                          description="Draw, from the MCAP traces alone (every trace.mcap below DIR), "
+                                      "trajectory snapshots over the CNR map (Fig. 2), transmit power, "
+                                      "buffer and LOS over time (Fig. 3) and, for runs that differ in "
+                                      "psi, trajectories per psi (Fig. 4). Writes DIR/figures/*.png.")
+    plot.add_argument("directory", help="a run, compare or sweep directory")
+    plot.add_argument("--all-seeds", action="store_true",
+                      help="figures for every seed (default: the lowest seed per scenario)")
+    plot.add_argument("--method", default="proposed", help="method of the psi figure (default proposed)")
+    plot.add_argument("--times", type=float, nargs="+", metavar="T_S",
+                      help="snapshot times in seconds (default: spread over the runs)")
+    plot.set_defaults(func=cmd_plot)
 
     scen = sub.add_parser("scenario", help="scenario tools (random families)")
     scen_sub = scen.add_subparsers(dest="scenario_command", required=True)

@@ -1,0 +1,712 @@
+"""Figures of recorded runs, from their MCAP traces alone (the paper's Figs. 2, 3 and 4).
+
+    plot_directory(DIR) -> [PNG paths]          (or: python -m orchestrator.plots DIR)
+
+``DIR`` is one run directory or any directory holding run directories at any depth (a
+comparison of methods, a psi sweep, several seeds). Every ``trace.mcap`` below it is read
+(settings from its ``scenario`` metadata, the rest from its messages), the runs are grouped
+by scenario name and seed, and the figures go to ``DIR/figures/``:
+
+``fig2_snapshots_<scenario>_seed<S>.png`` (paper Fig. 2)
+    One row per run variant (method, and psi or other settings where the runs differ),
+    one column per snapshot time. Each panel: the expected CNR of the workspace at that
+    time as the channel model sees it (path loss only, no fading; LOS/NLOS from the true
+    obstacle positions at that time against the base station), the obstacles (red discs of
+    ``radius_m``), their safety discs (black circles of ``safety.r_safe_m``), their paths so
+    far (red dashed), the base station, start (white dot), goal (black dot), the straight
+    reference path (black dashed) and the robot's trajectory so far.
+``fig3_timeseries_<scenario>_seed<S>.png`` (paper Fig. 3)
+    Transmit power (log scale, P_max drawn; zero power drawn at a floor, said in the
+    legend), buffer length (0 and L_max drawn) and LOS status over time, all variants.
+``fig4_psi_<scenario>_<method>_seed<S>.png`` (paper Fig. 4), only when the runs of one
+    method differ in ``buffer.psi_Mbps``: that method's trajectories for every psi on the
+    same snapshot panels, over the CNR map of each snapshot time, legend by psi.
+
+By default only the lowest seed of each scenario is drawn (``all_seeds=True``: every seed).
+Snapshot times default to evenly spaced times over the runs' durations (``times_s`` to
+choose them).
+
+The obstacles' motion does not depend on the robot and their noise is drawn from streams
+keyed by the seed (common random numbers), so all runs of a scenario and seed share one
+obstacle history; the figures check this and, if it does not hold (e.g. runs whose
+obstacle settings differ), draw every run with its own obstacles and say so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import sys
+import textwrap
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display: figures are files
+
+import matplotlib.colors  # noqa: E402
+import matplotlib.image  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib import patheffects  # noqa: E402
+from matplotlib.collections import PatchCollection  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
+from services import protocol as p  # noqa: E402
+from services.settings import ChannelSettings, Scenario  # noqa: E402
+
+METHOD_ORDER = ("proposed", "motion_baseline", "comm_baseline")
+METHOD_NAMES = {"proposed": "proposed", "motion_baseline": "motion baseline",
+                "comm_baseline": "communication baseline"}
+# Distinct on the viridis map (dark purple .. yellow) and in the line plots.
+METHOD_COLOURS = {"proposed": "#ff7f0e", "motion_baseline": "#00e5ff",
+                  "comm_baseline": "#ff4fd8"}
+VARIANT_COLOURS = ("#ff7f0e", "#00e5ff", "#ff4fd8", "#a0ff40", "#ffffff", "#ffd700",
+                   "#c8a2ff", "#ff9e9e")
+LINESTYLES = ("-", (0, (5, 2)), (0, (5, 2, 1, 2)), (0, (1.5, 1.5)))
+GRID_N = 150
+DPI = 110
+CNR_CMAP = "viridis"
+
+
+# ----------------------------------------------------------------------------- the channel map
+
+def los_grid(xs: np.ndarray, ys: np.ndarray, bs: tuple[float, float],
+             centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """LOS (True) at every point (xs, ys) against the base station ``bs``.
+
+    The same test as ``services.channel.model.line_of_sight`` (NLOS when the segment
+    point-BS comes closer than an obstacle's radius to its centre, the projection clamped
+    to the segment, a zero-length segment measured to its end point), reimplemented with
+    numpy broadcasting over (points x obstacles): the scalar function would take
+    GRID_N^2 x obstacles Python calls per snapshot (~10^5 on the 150 x 150 grid, a dozen
+    snapshots per figure), i.e. seconds per figure instead of milliseconds. tests/test_plots.py checks the two against each other on random points.
+    Obstacles with a NaN position (absent at that step) never block.
+    """
+    xs = np.asarray(xs, dtype=float)
+    ys = np.asarray(ys, dtype=float)
+    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+    radii = np.asarray(radii, dtype=float).reshape(-1)
+    if centres.shape[0] == 0:
+        return np.ones(np.broadcast(xs, ys).shape, dtype=bool)
+    ax, ay = xs[..., None], ys[..., None]                 # segment start: the point
+    abx, aby = bs[0] - ax, bs[1] - ay                     # segment direction: to the BS
+    length2 = abx * abx + aby * aby
+    cx, cy = centres[:, 0], centres[:, 1]
+    degenerate = length2 <= 0.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = ((cx - ax) * abx + (cy - ay) * aby) / np.where(degenerate, 1.0, length2)
+    s = np.where(degenerate, 0.0, np.clip(s, 0.0, 1.0))
+    dist = np.hypot(cx - (ax + s * abx), cy - (ay + s * aby))
+    with np.errstate(invalid="ignore"):
+        blocked = (dist < radii).any(axis=-1)            # NaN < r is False: no block
+    return ~blocked
+
+
+def expected_cnr_dB(xs: np.ndarray, ys: np.ndarray, los: np.ndarray,
+                    bs: tuple[float, float], ch: ChannelSettings) -> np.ndarray:
+    """Expected CNR (path loss, no fading), vectorised ``cnr_dB(path_gain_dB(d, los), 0)``."""
+    d = np.maximum(np.hypot(np.asarray(xs) - bs[0], np.asarray(ys) - bs[1]), ch.min_distance_m)
+    gain = np.where(los, ch.los_C_dB - 10.0 * ch.los_eta * np.log10(d),
+                    ch.nlos_C_dB - 10.0 * ch.nlos_eta * np.log10(d))
+    return gain - ch.noise_dBm
+
+
+def cnr_map(scenario: Scenario, obstacles_xy: np.ndarray, radii: np.ndarray,
+            n: int = GRID_N) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """(n x n expected CNR on the workspace's cell centres, imshow extent)."""
+    x0, x1, y0, y1 = scenario.workspace
+    xs = x0 + (np.arange(n) + 0.5) * (x1 - x0) / n
+    ys = y0 + (np.arange(n) + 0.5) * (y1 - y0) / n
+    gx, gy = np.meshgrid(xs, ys)                          # row = y, column = x
+    bs = scenario.base_station.position
+    los = los_grid(gx, gy, bs, obstacles_xy, radii)
+    return expected_cnr_dB(gx, gy, los, bs, scenario.channel), (x0, x1, y0, y1)
+
+
+# ----------------------------------------------------------------------------- reading traces
+
+@dataclass
+class RunTrace:
+    """One recorded run, as arrays over its world/state steps."""
+    directory: Path
+    run_id: str
+    scenario: Scenario
+    resolved: dict
+    steps: np.ndarray
+    t_s: np.ndarray
+    xy: np.ndarray                 # (K, 2) robot position
+    buffer_Mb: np.ndarray
+    lost_Mb: np.ndarray            # cumulative
+    obstacle_ids: list[int]
+    obstacles_xy: np.ndarray       # (K, M, 2), NaN where an obstacle is absent
+    obstacle_radius_m: np.ndarray  # (M,)
+    los: np.ndarray                # (K,) 1.0 / 0.0, NaN where channel/link is missing
+    tx_power_W: np.ndarray         # (K,) NaN where channel/tx is missing
+    label: str = ""
+    colour: str = "#ffffff"
+    linestyle: str = "-"
+
+    @property
+    def method(self) -> str:
+        return self.scenario.planner.method
+
+    @property
+    def psi_Mbps(self) -> float:
+        return self.scenario.buffer.psi_Mbps
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+    @property
+    def reached_goal(self) -> bool:
+        gx, gy = self.scenario.robot.goal
+        x, y = self.xy[-1]
+        return math.hypot(x - gx, y - gy) <= self.scenario.robot.goal_tolerance_m
+
+    def index_at(self, t_s: float) -> int:
+        """The last step at or before t_s (the final one if the run ended earlier)."""
+        return max(0, int(np.searchsorted(self.t_s, t_s + 1e-9, side="right")) - 1)
+
+    def outcome(self) -> str:
+        text = (f"goal at {self.duration_s:.1f} s" if self.reached_goal
+                else f"goal not reached by {self.duration_s:.1f} s")
+        if self.lost_Mb[-1] > 0.0:
+            text += f", lost {self.lost_Mb[-1]:.3g} Mb"
+        return text
+
+
+def find_traces(directory: Path) -> list[Path]:
+    directory = Path(directory)
+    figures = directory / "figures"
+    return sorted(path for path in directory.rglob("trace.mcap")
+                  if figures not in path.parents)
+
+
+def load_run(trace: Path) -> RunTrace:
+    trace = Path(trace)
+    meta = read_metadata(trace)
+    run_id = meta["run"]["run_id"]
+    resolved = json.loads(meta["scenario"]["resolved_json"])
+    scenario = Scenario.from_dict(resolved)
+    states: dict[int, dict] = {}
+    links: dict[int, dict] = {}
+    txs: dict[int, dict] = {}
+    wanted = {p.WORLD_STATE: states, p.CHANNEL_LINK: links, p.CHANNEL_TX: txs}
+    for key, _log_time, msg in read_messages(trace):
+        table = wanted.get(p.topic_of(run_id, key))
+        if table is not None:
+            table[msg["step"]] = msg
+    if not states:
+        raise ValueError(f"{trace}: no {p.WORLD_STATE} message")
+    steps = np.array(sorted(states))
+    ordered = [states[k] for k in steps]
+    ids = sorted({o["id"] for s in ordered for o in s["obstacles"]})
+    column = {oid: j for j, oid in enumerate(ids)}
+    obstacles = np.full((len(steps), len(ids), 2), np.nan)
+    radius = np.zeros(len(ids))
+    for i, s in enumerate(ordered):
+        for o in s["obstacles"]:
+            j = column[o["id"]]
+            obstacles[i, j] = (o["x_m"], o["y_m"])
+            radius[j] = o["radius_m"]
+    nan = float("nan")
+    return RunTrace(
+        directory=trace.parent, run_id=run_id, scenario=scenario, resolved=resolved,
+        steps=steps, t_s=np.array([s["t_s"] for s in ordered]),
+        xy=np.array([(s["robot"]["x_m"], s["robot"]["y_m"]) for s in ordered]),
+        buffer_Mb=np.array([s["buffer_Mb"] for s in ordered]),
+        lost_Mb=np.array([s["lost_Mb"] for s in ordered]),
+        obstacle_ids=ids, obstacles_xy=obstacles, obstacle_radius_m=radius,
+        los=np.array([float(links[k]["los"]) if k in links else nan for k in steps]),
+        tx_power_W=np.array([txs[k]["tx_power_W"] if k in txs else nan for k in steps]))
+
+
+def _flatten(value, prefix: str = "") -> dict[str, object]:
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        out = {}
+        for i, v in enumerate(value):
+            out.update(_flatten(v, f"{prefix}{i}."))
+        return out
+    return {prefix[:-1]: json.dumps(value)}
+
+
+def _fmt_number(value: float) -> str:
+    return f"{value:g}"
+
+
+def label_runs(runs: list[RunTrace]) -> None:
+    """Order the runs of one group and give each a label, colour and line style.
+
+    The label names the method, psi where it varies in the group, and any other setting
+    that differs; runs that still look alike get their directory name.
+    """
+    runs.sort(key=lambda r: (METHOD_ORDER.index(r.method) if r.method in METHOD_ORDER else 99,
+                             r.psi_Mbps, str(r.directory)))
+    flat = [_flatten(r.resolved) for r in runs]
+    keys = sorted(set().union(*flat))
+    ignore = {"name", "seed", "planner.method", "buffer.psi_Mbps"}
+    differing = [k for k in keys if k not in ignore
+                 and len({f.get(k, "(unset)") for f in flat}) > 1]
+    psi_varies = len({r.psi_Mbps for r in runs}) > 1
+    labels = []
+    for r, f in zip(runs, flat):
+        parts = [METHOD_NAMES.get(r.method, r.method)]
+        if psi_varies:
+            parts.append(f"ψ = {_fmt_number(r.psi_Mbps)} Mbps")
+        # At most three other settings, so a label stays one line.
+        extra = [f"{k}={f.get(k, '(unset)')}" for k in differing]
+        parts.extend(extra[:3] + (["..."] if len(extra) > 3 else []))
+        labels.append(", ".join(parts))
+    counts: dict[str, int] = {}
+    for text in labels:
+        counts[text] = counts.get(text, 0) + 1
+    for r, text in zip(runs, labels):
+        r.label = text if counts[text] == 1 else f"{text} [{r.directory.name}]"
+    # One colour per method when each method appears once (the same colours in every
+    # figure), else one colour per variant; the line style (Fig. 3) tells runs apart too.
+    methods = [r.method for r in runs]
+    per_method = len(set(methods)) == len(methods) and all(m in METHOD_COLOURS for m in methods)
+    for k, r in enumerate(runs):
+        r.colour = METHOD_COLOURS[r.method] if per_method else VARIANT_COLOURS[k % len(VARIANT_COLOURS)]
+        r.linestyle = LINESTYLES[k % len(LINESTYLES)]
+
+
+@dataclass
+class Group:
+    """The runs of one scenario and seed, and the obstacle history they share."""
+    name: str
+    seed: int
+    runs: list[RunTrace]
+    world: RunTrace = field(init=False)       # the longest run: the obstacle history
+    shared_world: bool = field(init=False)    # every run saw the same obstacles
+
+    def __post_init__(self):
+        label_runs(self.runs)
+        self.world = max(self.runs, key=lambda r: len(r.steps))
+        self.shared_world = all(_same_world(self.world, r) for r in self.runs)
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.world.scenario
+
+    def obstacles_at(self, run: RunTrace, t_s: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """(obstacle history up to t (i+1, M, 2), radii, i) for drawing ``run`` at t."""
+        source = self.world if self.shared_world else run
+        i = source.index_at(t_s)
+        return source.obstacles_xy[:i + 1], source.obstacle_radius_m, i
+
+
+def _map_channel(scenario: Scenario) -> ChannelSettings:
+    """The channel settings the CNR map depends on (not the power policy)."""
+    return dataclasses.replace(scenario.channel, power_policy="report")
+
+
+def _same_world(a: RunTrace, b: RunTrace) -> bool:
+    if (a.obstacle_ids != b.obstacle_ids
+            or a.scenario.base_station.position != b.scenario.base_station.position
+            or a.scenario.workspace != b.scenario.workspace
+            or _map_channel(a.scenario) != _map_channel(b.scenario)
+            or not np.allclose(a.obstacle_radius_m, b.obstacle_radius_m)):
+        return False
+    n = min(len(a.steps), len(b.steps))
+    return bool(np.array_equal(a.steps[:n], b.steps[:n])
+                and np.allclose(a.obstacles_xy[:n], b.obstacles_xy[:n], atol=1e-9,
+                                equal_nan=True))
+
+
+def group_runs(runs: Iterable[RunTrace]) -> list[Group]:
+    by_key: dict[tuple[str, int], list[RunTrace]] = {}
+    for r in runs:
+        by_key.setdefault((r.scenario.name, r.scenario.seed), []).append(r)
+    return [Group(name, seed, rs) for (name, seed), rs in sorted(by_key.items())]
+
+
+# ----------------------------------------------------------------------------- drawing helpers
+
+def snapshot_times(runs: Sequence[RunTrace], count: int = 4) -> list[float]:
+    """``count`` times spread over the runs (the paper's successive snapshots).
+
+    Evenly spaced up to the longest run, unless the longest run is much longer than the
+    typical one (a run stuck until the time limit): then the first ``count - 1`` spread
+    over the median duration and the last one is the end of the longest run, so that the
+    typical runs are not all finished by the second column.
+    """
+    ends = np.array([r.duration_s for r in runs])
+    longest, typical = float(ends.max()), float(np.median(ends))
+    if longest <= 0.0:
+        return [0.0]
+    if count > 1 and longest > 1.25 * typical and typical > 0.0:
+        return [typical * (i + 1) / (count - 1) for i in range(count - 1)] + [longest]
+    return [longest * (i + 1) / count for i in range(count)]
+
+
+def _round_time(t: float, dt: float) -> float:
+    return round(round(t / dt) * dt, 6)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "run"
+
+
+def _draw_map(ax, image: np.ndarray, extent, norm) -> matplotlib.image.AxesImage:
+    return ax.imshow(image, origin="lower", extent=extent, cmap=CNR_CMAP, norm=norm,
+                     interpolation="nearest", aspect="equal")
+
+
+def _draw_scene(ax, scenario: Scenario, history: np.ndarray, radii: np.ndarray) -> None:
+    """Everything but the robot: obstacles, safety discs, their paths, BS, start, goal, ref."""
+    x0, x1, y0, y1 = scenario.workspace
+    sx, sy = scenario.robot.start[:2]
+    gx, gy = scenario.robot.goal
+    ax.plot([sx, gx], [sy, gy], color="black", linestyle="--", linewidth=1.2, zorder=3)
+    now = history[-1]
+    if history.shape[1]:
+        for j in range(history.shape[1]):
+            ax.plot(history[:, j, 0], history[:, j, 1], color="red", linestyle="--",
+                    linewidth=1.1, zorder=4)
+        present = ~np.isnan(now[:, 0])
+        ax.add_collection(PatchCollection(
+            [Circle(tuple(c), r) for c, r in zip(now[present], radii[present])],
+            facecolor="red", edgecolor="darkred", linewidth=0.8, zorder=5))
+        r_safe = scenario.safety.r_safe_m
+        ax.add_collection(PatchCollection(
+            [Circle(tuple(c), r_safe) for c in now[present]],
+            facecolor="none", edgecolor="black", linewidth=1.2, zorder=5))
+    bx, by = scenario.base_station.position
+    ax.plot([bx], [by], marker="^", markersize=11, color="white", markeredgecolor="black",
+            markeredgewidth=1.2, linestyle="none", zorder=8, clip_on=False)
+    ax.plot([sx], [sy], marker="o", markersize=8, color="white", markeredgecolor="black",
+            linestyle="none", zorder=7)
+    ax.plot([gx], [gy], marker="o", markersize=8, color="black", markeredgecolor="white",
+            linestyle="none", zorder=7)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+
+
+def _outline(width: float) -> list:
+    return [patheffects.withStroke(linewidth=width + 1.0, foreground="black")]
+
+
+def _draw_robot(ax, run: RunTrace, i: int, width: float = 2.2, zorder: float = 6) -> None:
+    ax.plot(run.xy[:i + 1, 0], run.xy[:i + 1, 1], color=run.colour, linewidth=width,
+            zorder=zorder, path_effects=_outline(width), solid_capstyle="round")
+    ax.plot([run.xy[i, 0]], [run.xy[i, 1]], marker="o", markersize=6.5, color=run.colour,
+            markeredgecolor="black", linestyle="none", zorder=zorder + 0.5)
+
+
+def _scene_legend_handles(scenario: Scenario) -> list:
+    return [
+        Line2D([], [], color="black", linestyle="--", label="reference path (straight)"),
+        Line2D([], [], marker="o", color="white", markeredgecolor="black", linestyle="none",
+               markersize=8, label="start"),
+        Line2D([], [], marker="o", color="black", linestyle="none", markersize=8,
+               label="goal"),
+        Line2D([], [], marker="^", color="white", markeredgecolor="black", linestyle="none",
+               markersize=10, label="base station"),
+        Line2D([], [], marker="o", color="red", markeredgecolor="darkred", linestyle="none",
+               markersize=9, label="obstacle (blocking disc)"),
+        Line2D([], [], marker="o", color="none", markeredgecolor="black", linestyle="none",
+               markersize=12, label=f"safety disc r_safe = {scenario.safety.r_safe_m:g} m"),
+        Line2D([], [], color="red", linestyle="--", label="obstacle path so far"),
+    ]
+
+
+def _cnr_norm(maps: Iterable[np.ndarray]) -> matplotlib.colors.Normalize:
+    values = np.concatenate([m.ravel() for m in maps])
+    return matplotlib.colors.Normalize(vmin=float(np.floor(values.min() / 10) * 10),
+                                       vmax=float(np.ceil(values.max() / 10) * 10))
+
+
+CNR_LABEL = "expected CNR (dB): path loss only, no fading"
+
+
+def _map_note(scenario: Scenario) -> str:
+    bx, by = scenario.base_station.position
+    return (f"Background: expected CNR at each point as the channel model sees it at that "
+            f"time (LOS/NLOS against the base station at ({bx:g}, {by:g}) from the obstacles' "
+            f"positions then; noise {scenario.channel.noise_dBm:g} dBm). "
+            f"Dark wedges are the obstacles' NLOS shadows.")
+
+
+# ----------------------------------------------------------------------------- Fig. 2
+
+def figure_snapshots(group: Group, out: Path, times_s: Sequence[float] | None = None) -> Path:
+    runs = group.runs
+    sc = group.scenario
+    times = [_round_time(t, sc.dt_s) for t in (times_s or snapshot_times(runs))]
+    cache: dict[tuple, np.ndarray] = {}
+    cells = []
+    for run in runs:
+        row = []
+        for t in times:
+            history, radii, i_world = group.obstacles_at(run, t)
+            key = (id(group.world) if group.shared_world else id(run), i_world)
+            if key not in cache:
+                cache[key] = cnr_map(run.scenario, history[-1], radii)[0]
+            row.append((history, radii, cache[key], run.index_at(t)))
+        cells.append(row)
+    norm = _cnr_norm(cache.values())
+    extent = tuple(sc.workspace)
+    n_rows, n_cols = len(runs), len(times)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.3 * n_cols + 1.4, 3.3 * n_rows + 1.9),
+                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    image = None
+    for r, (run, row) in enumerate(zip(runs, cells)):
+        for c, (t, (history, radii, grid, i)) in enumerate(zip(times, row)):
+            ax = axes[r, c]
+            image = _draw_map(ax, grid, extent, norm)
+            _draw_scene(ax, run.scenario, history, radii)
+            _draw_robot(ax, run, i)
+            title = f"t = {t:.1f} s"
+            if t > run.duration_s + 1e-9:
+                title += f" (run ended {run.duration_s:.1f} s)"
+            ax.set_title(title, fontsize=9.5)
+            if r == n_rows - 1:
+                ax.set_xlabel("x (m)")
+            if c == 0:
+                ax.set_ylabel(f"{run.label}\ny (m)", fontsize=9.5)
+    fig.colorbar(image, ax=axes, label=CNR_LABEL, shrink=min(1.0, 0.5 + 0.15 * n_rows),
+                 aspect=30)
+    robots = [Line2D([], [], color=run.colour, linewidth=2.2, path_effects=_outline(2.2),
+                     marker="o", markevery=[-1], markeredgecolor="black",
+                     label=f"robot: {run.label} ({run.outcome()})") for run in runs]
+    fig.legend(handles=robots + _scene_legend_handles(sc), loc="outside lower center",
+               ncol=3, fontsize=8.5, frameon=False)
+    note = "" if group.shared_world else "  [runs saw different obstacles: each row its own]"
+    fig.suptitle(f"{group.name}, seed {group.seed}: trajectories at successive times "
+                 f"(Fig. 2 style){note}\n{_wrap(_map_note(sc), 120)}", fontsize=10.5)
+    path = out / f"fig2_snapshots_{_slug(group.name)}_seed{group.seed}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _wrap(text: str, width: int) -> str:
+    return "\n".join(textwrap.wrap(text, width))
+
+
+# ----------------------------------------------------------------------------- Fig. 3
+
+def power_floor_W(runs: Sequence[RunTrace]) -> float:
+    """A decade below the smallest positive power: only zero power sits on the floor."""
+    powers = np.concatenate([r.tx_power_W[np.isfinite(r.tx_power_W)] for r in runs])
+    positive = powers[powers > 0.0]
+    if positive.size == 0:
+        return 1e-9
+    return float(10.0 ** (math.floor(math.log10(positive.min())) - 1))
+
+
+def figure_timeseries(group: Group, out: Path) -> Path:
+    runs = group.runs
+    sc = group.scenario
+    floor = power_floor_W(runs)
+    fig, (ax_p, ax_b, ax_l) = plt.subplots(
+        3, 1, figsize=(13.0, 9.4), sharex=True, layout="constrained",
+        gridspec_kw={"height_ratios": (1.4, 1.2, 0.8)})
+    n = len(runs)
+    # Coinciding lines (the fixed-rate baselines hold the same buffer, share LOS steps):
+    # earlier runs are drawn wider and below, so every run stays visible as a stripe.
+    widths = [1.4 + 0.9 * (n - 1 - k) for k in range(n)]
+    # LOS: 1/0 per step; runs also offset slightly.
+    offsets = (np.arange(n) - (n - 1) / 2) * (0.05 if n > 1 else 0.0)
+    for k, (run, width, off) in enumerate(zip(runs, widths, offsets)):
+        style = dict(color=run.colour, linestyle=run.linestyle, linewidth=width, zorder=2 + k,
+                     path_effects=[patheffects.withStroke(linewidth=width + 1.0,
+                                                          foreground="#333333")])
+        power = np.where(run.tx_power_W > floor, run.tx_power_W, floor)
+        # Solid in the power panel: dashes break up a step line that changes every step.
+        ax_p.step(run.t_s, power, where="post", label=f"{run.label}\n({run.outcome()})",
+                  **{**style, "linestyle": "-"})
+        ax_b.plot(run.t_s, run.buffer_Mb, label=run.label, **style)
+        ax_l.step(run.t_s, run.los + off, where="post", label=run.label, **style)
+    p_max = sorted({r.scenario.channel.p_max_W for r in runs})
+    for value in p_max:
+        ax_p.axhline(value, color="red", linestyle="--", linewidth=1.3,
+                     label=f"power limit P_max = {value:g} W")
+    ax_p.axhline(floor, color="grey", linestyle=":", linewidth=1.2,
+                 label=f"floor {floor:.0e} W: zero power\n(not sending) is drawn here")
+    ax_p.set_yscale("log")
+    ax_p.set_ylabel("transmit power (W, log scale)")
+    ax_p.set_title("transmit power (channel/tx: power the commanded rate needs at the realised "
+                   f"CNR, '{sc.channel.power_policy}' policy)", fontsize=10)
+    ax_p.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax_p.grid(True, which="major", alpha=0.3)
+    for value in sorted({r.scenario.buffer.max_Mb for r in runs}):
+        ax_b.axhline(value, color="red", linestyle="--", linewidth=1.3,
+                     label=f"capacity L_max = {value:g} Mb")
+    ax_b.axhline(0.0, color="black", linestyle="--", linewidth=1.0, label="empty (0 Mb)")
+    ax_b.set_ylabel("buffer length (Mb)")
+    psis = sorted({r.psi_Mbps for r in runs})
+    ax_b.set_title("buffer length (world/state), incoming rate ψ = "
+                   + ", ".join(_fmt_number(v) for v in psis) + " Mbps", fontsize=10)
+    ax_b.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax_b.grid(True, alpha=0.3)
+    ax_l.set_yticks([0, 1], ["NLOS (0)", "LOS (1)"])
+    ax_l.set_ylim(-0.35, 1.35)
+    ax_l.set_ylabel("LOS status")
+    ax_l.set_title("LOS status (channel/link)" + ("; lines offset slightly so that they do "
+                                                    "not hide each other" if n > 1 else ""),
+                   fontsize=10)
+    ax_l.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax_l.set_xlabel("time (s)")
+    ax_l.grid(True, alpha=0.3)
+    ax_l.set_xlim(0.0, max(r.duration_s for r in runs) * 1.01 + sc.dt_s)
+    fig.suptitle(f"{group.name}, seed {group.seed}: transmit power, buffer and LOS over time "
+                 "(Fig. 3 style; lines end when a run ends)", fontsize=11)
+    path = out / f"fig3_timeseries_{_slug(group.name)}_seed{group.seed}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- Fig. 4
+
+def sweep_runs(group: Group, method: str = "proposed") -> tuple[str, list[RunTrace]]:
+    """(method, one run per psi) of the group's psi sweep; [] when there is none.
+
+    ``method`` if its runs differ in psi, else the method with the most psi values. Among
+    several runs of one psi (other settings differ), the first in the group's order.
+    """
+    by_method: dict[str, dict[float, RunTrace]] = {}
+    for run in group.runs:
+        by_method.setdefault(run.method, {}).setdefault(run.psi_Mbps, run)
+    if len(by_method.get(method, {})) < 2:
+        candidates = [m for m, runs in by_method.items() if len(runs) >= 2]
+        if not candidates:
+            return method, []
+        method = max(candidates, key=lambda m: (len(by_method[m]), -METHOD_ORDER.index(m)
+                                                if m in METHOD_ORDER else -99))
+    chosen = by_method[method]
+    return method, [chosen[psi] for psi in sorted(chosen)]
+
+
+def figure_psi(group: Group, out: Path, method: str = "proposed",
+               times_s: Sequence[float] | None = None) -> Path | None:
+    method, runs = sweep_runs(group, method)
+    if not runs:
+        return None
+    sc = group.scenario
+    times = [_round_time(t, sc.dt_s) for t in (times_s or snapshot_times(runs))]
+    # The obstacles of the sweep's longest run (the same for every run when shared_world).
+    world = group.world if group.shared_world else max(runs, key=lambda r: len(r.steps))
+    maps = []
+    for t in times:
+        i = world.index_at(t)
+        maps.append((world.obstacles_xy[:i + 1], world.obstacle_radius_m,
+                     cnr_map(world.scenario, world.obstacles_xy[i], world.obstacle_radius_m)[0]))
+    norm = _cnr_norm(m[2] for m in maps)
+    n_cols = len(times)
+    widths = [2.0 + 1.3 * (len(runs) - 1 - k) for k in range(len(runs))]
+    fig, axes = plt.subplots(1, n_cols, figsize=(3.5 * n_cols + 1.4, 5.6), squeeze=False,
+                             sharey=True, layout="constrained")
+    image = None
+    for c, (t, (history, radii, grid)) in enumerate(zip(times, maps)):
+        ax = axes[0, c]
+        image = _draw_map(ax, grid, tuple(sc.workspace), norm)
+        _draw_scene(ax, world.scenario, history, radii)
+        # Overlaid trajectories coincide at first: earlier ones wider and below.
+        for k, run in enumerate(runs):
+            _draw_robot(ax, run, run.index_at(t), width=widths[k], zorder=6 + 0.1 * k)
+        ax.set_title(f"t = {t:.1f} s", fontsize=10)
+        ax.set_xlabel("x (m)")
+        if c == 0:
+            ax.set_ylabel("y (m)")
+    fig.colorbar(image, ax=axes, label=CNR_LABEL, shrink=0.8, aspect=25)
+    handles = [Line2D([], [], color=r.colour, linewidth=w, path_effects=_outline(w),
+                      label=f"ψ = {_fmt_number(r.psi_Mbps)} Mbps ({r.outcome()})")
+               for r, w in zip(runs, widths)]
+    fig.legend(handles=handles + _scene_legend_handles(sc), loc="outside lower center", ncol=4,
+               fontsize=8.5, frameon=False)
+    note = ("" if group.shared_world or len({id(r) for r in runs} - {id(world)}) == 0
+            else f"  [obstacles and map of the run ψ = {world.psi_Mbps:g} Mbps]")
+    fig.suptitle(f"{group.name}, seed {group.seed}: {METHOD_NAMES.get(method, method)} for "
+                 f"each incoming data rate ψ (Fig. 4 style){note}\n"
+                 f"{_wrap(_map_note(sc), 130)}", fontsize=10.5)
+    path = out / f"fig4_psi_{_slug(group.name)}_{_slug(method)}_seed{group.seed}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- entry point
+
+def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "proposed",
+                   times_s: Sequence[float] | None = None) -> list[Path]:
+    """Write the figures of every trace below ``directory`` to ``directory/figures``.
+
+    Groups runs by scenario name and seed; draws the lowest seed of each scenario unless
+    ``all_seeds``. ``method``: the method of the psi figure (Fig. 4). ``times_s``: the
+    snapshot times of Figs. 2 and 4 (default: spread over the runs). A trace that cannot be
+    read is skipped with a warning. Returns the written PNG paths.
+    """
+    directory = Path(directory)
+    traces = find_traces(directory)
+    if not traces:
+        raise FileNotFoundError(f"no trace.mcap below {directory}")
+    runs = []
+    for trace in traces:
+        try:
+            runs.append(load_run(trace))
+        except Exception as exc:  # noqa: BLE001 - one bad trace must not stop the others
+            warnings.warn(f"skipping {trace}: {exc.__class__.__name__}: {exc}", stacklevel=2)
+    if not runs:
+        raise ValueError(f"no readable trace below {directory}")
+    groups = group_runs(runs)
+    if not all_seeds:
+        lowest: dict[str, int] = {}
+        for g in groups:
+            lowest[g.name] = min(lowest.get(g.name, g.seed), g.seed)
+        groups = [g for g in groups if g.seed == lowest[g.name]]
+    out = directory / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for g in groups:
+        written.append(figure_snapshots(g, out, times_s))
+        written.append(figure_timeseries(g, out))
+        psi = figure_psi(g, out, method, times_s)
+        if psi is not None:
+            written.append(psi)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    parser = argparse.ArgumentParser(prog="python -m orchestrator.plots",
+                                     description="Figures (PNG) of every trace.mcap below DIR, "
+                                                 "written to DIR/figures/.")
+    parser.add_argument("directory", type=Path)
+    parser.add_argument("--all-seeds", action="store_true",
+                        help="figures for every seed (default: the lowest seed per scenario)")
+    parser.add_argument("--method", default="proposed",
+                        help="method of the psi-sweep figure (default: proposed)")
+    parser.add_argument("--times", type=float, nargs="+", metavar="T_S",
+                        help="snapshot times in seconds (default: spread over the runs)")
+    args = parser.parse_args(argv)
+    try:
+        paths = plot_directory(args.directory, all_seeds=args.all_seeds, method=args.method,
+                               times_s=args.times)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"plots: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

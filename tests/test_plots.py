@@ -1,0 +1,214 @@
+"""Figures from recorded traces (orchestrator/plots.py).
+
+Real short runs of Scenario 1 (four service processes each, MCAP written) are plotted;
+the vectorised LOS/CNR map is checked against the channel model's scalar functions.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from orchestrator import plots
+from orchestrator.lockstep import Lockstep
+from orchestrator.recorder import read_messages, read_metadata
+from orchestrator.scenario import load_scenario
+from services import protocol as p
+from services.channel.model import cnr_dB, line_of_sight, path_gain_dB
+from services.settings import ChannelSettings
+from services.types import Obstacle
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIO1 = REPO / "scenarios" / "scenario1.toml"
+
+
+# ----------------------------------------------------------------------------- the CNR map
+
+def _random_obstacles(rng, count):
+    return [Obstacle(id=j, x_m=float(rng.uniform(0, 10)), y_m=float(rng.uniform(0, 10)),
+                     vx_mps=0.0, vy_mps=0.0, radius_m=float(rng.uniform(0.1, 1.0)))
+            for j in range(count)]
+
+
+@pytest.mark.parametrize("bs", [(0.0, 0.0), (10.0, 0.0), (4.0, 6.0)])
+def test_los_grid_matches_line_of_sight_on_random_points(bs):
+    rng = np.random.default_rng(12345)
+    for trial in range(20):
+        obstacles = _random_obstacles(rng, int(rng.integers(0, 6)))
+        xs = rng.uniform(-1, 11, 400)
+        ys = rng.uniform(-1, 11, 400)
+        # Special points: the base station itself (zero-length segment), the obstacle
+        # centres (inside a disc), and points just behind each obstacle (in its shadow).
+        extra = [bs] + [(o.x_m, o.y_m) for o in obstacles]
+        for o in obstacles:
+            dx, dy = o.x_m - bs[0], o.y_m - bs[1]
+            extra.append((o.x_m + 0.5 * dx, o.y_m + 0.5 * dy))
+        xs = np.concatenate([xs, [e[0] for e in extra]])
+        ys = np.concatenate([ys, [e[1] for e in extra]])
+        centres = np.array([(o.x_m, o.y_m) for o in obstacles]).reshape(-1, 2)
+        radii = np.array([o.radius_m for o in obstacles])
+        grid = plots.los_grid(xs, ys, bs, centres, radii)
+        scalar = np.array([line_of_sight(float(x), float(y), bs, obstacles)
+                           for x, y in zip(xs, ys)])
+        assert grid.shape == xs.shape
+        assert np.array_equal(grid, scalar), trial
+        if obstacles:
+            assert not scalar.all()  # the shadow points are NLOS: the test has teeth
+
+
+def test_los_grid_2d_shape_and_absent_obstacles():
+    xs, ys = np.meshgrid(np.linspace(0, 10, 7), np.linspace(0, 10, 5))
+    centres = np.array([[5.0, 5.0], [np.nan, np.nan]])
+    radii = np.array([0.5, 3.0])
+    grid = plots.los_grid(xs, ys, (0.0, 0.0), centres, radii)
+    assert grid.shape == (5, 7)
+    # The NaN obstacle (absent at that step) blocks nothing; the real one blocks (10, 10).
+    obstacles = [Obstacle(0, 5.0, 5.0, 0.0, 0.0, 0.5)]
+    expected = np.array([[line_of_sight(float(x), float(y), (0.0, 0.0), obstacles)
+                          for x, y in zip(rx, ry)] for rx, ry in zip(xs, ys)])
+    assert np.array_equal(grid, expected)
+    assert not grid[-1, -1]
+    assert plots.los_grid(xs, ys, (0.0, 0.0), np.zeros((0, 2)), np.zeros(0)).all()
+
+
+def test_expected_cnr_matches_channel_model():
+    ch = ChannelSettings()
+    rng = np.random.default_rng(3)
+    xs, ys = rng.uniform(-0.05, 10, 300), rng.uniform(-0.05, 10, 300)
+    xs[0], ys[0] = 0.0, 0.0                       # clamped distance
+    los = rng.random(300) < 0.5
+    got = plots.expected_cnr_dB(xs, ys, los, (0.0, 0.0), ch)
+    want = [cnr_dB(path_gain_dB(math.hypot(x, y), bool(l), ch), 0.0, ch)
+            for x, y, l in zip(xs, ys, los)]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    # MODEL.md sanity values (no fading): d = 5 m LOS 67.5 dB, NLOS 19.7 dB.
+    np.testing.assert_allclose(plots.expected_cnr_dB(np.array([3.0, 3.0]), np.array([4.0, 4.0]),
+                                                     np.array([True, False]), (0.0, 0.0), ch),
+                               [67.53, 19.74], atol=0.01)
+
+
+def test_snapshot_times():
+    class R:
+        def __init__(self, d):
+            self.duration_s = d
+    assert plots.snapshot_times([R(8.0), R(8.0)]) == [2.0, 4.0, 6.0, 8.0]
+    # One run stuck until the time limit: three columns over the typical run, one at its end.
+    times = plots.snapshot_times([R(12.0), R(12.0), R(40.0)])
+    assert times == pytest.approx([4.0, 8.0, 12.0, 40.0])
+
+
+# ----------------------------------------------------------------------------- real traces
+
+@pytest.fixture(scope="module")
+def traces(tmp_path_factory):
+    """Short real runs of Scenario 1: two methods at psi = 500, and proposed at psi = 100."""
+    root = tmp_path_factory.mktemp("plots")
+    text = SCENARIO1.read_text()
+    runs = {"compare/proposed": [("planner.method", "proposed")],
+            "compare/motion": [("planner.method", "motion_baseline")],
+            "psi100": [("planner.method", "proposed"), ("buffer.psi_Mbps", 100.0)]}
+    for name, overrides in runs.items():
+        scenario, _ = load_scenario(SCENARIO1, [("max_duration_s", 2.0), *overrides])
+        Lockstep(scenario, text, root / name).run()
+    return root
+
+
+def _check_png(path: Path, width: tuple[int, int], height: tuple[int, int]):
+    assert path.is_file() and path.stat().st_size > 20_000, path
+    image = mpimg.imread(path)
+    h, w = image.shape[:2]
+    assert width[0] <= w <= width[1] and height[0] <= h <= height[1], (path.name, w, h)
+    # Not a blank canvas: a map, lines, text.
+    assert image[..., :3].std() > 0.05
+
+
+def test_plot_compare_directory(traces, tmp_path):
+    compare = tmp_path / "compare"
+    shutil.copytree(traces / "compare", compare)
+    written = plots.plot_directory(compare)
+    names = sorted(f.name for f in written)
+    assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png"]
+    assert all(path.parent == compare / "figures" for path in written)
+    by_name = {f.name: f for f in written}
+    # Fig. 2: two rows (methods) x four columns; Fig. 3: three stacked panels.
+    _check_png(by_name["fig2_snapshots_scenario1_seed1.png"], (1200, 2200), (700, 1300))
+    _check_png(by_name["fig3_timeseries_scenario1_seed1.png"], (1100, 1800), (800, 1400))
+    # Plotting again replaces the files and does not read the figures directory.
+    assert sorted(f.name for f in plots.plot_directory(compare)) == names
+
+
+def test_plot_single_run_directory(traces, tmp_path):
+    single = tmp_path / "one"
+    shutil.copytree(traces / "compare" / "proposed", single)
+    written = plots.plot_directory(single)
+    assert sorted(f.name for f in written) == ["fig2_snapshots_scenario1_seed1.png",
+                                               "fig3_timeseries_scenario1_seed1.png"]
+    _check_png(written[0], (1200, 2200), (350, 900))   # one row of snapshots
+
+
+def test_plot_psi_sweep_at_any_depth(traces):
+    # The root holds the comparison (one level down) and the psi = 100 run: three runs,
+    # proposed at two psi values -> the Fig. 4 style figure appears too.
+    written = plots.plot_directory(traces)
+    names = sorted(f.name for f in written)
+    assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png",
+                     "fig4_psi_scenario1_proposed_seed1.png"]
+    by_name = {f.name: f for f in written}
+    _check_png(by_name["fig2_snapshots_scenario1_seed1.png"], (1200, 2200), (1000, 1800))
+    _check_png(by_name["fig4_psi_scenario1_proposed_seed1.png"], (1200, 2200), (400, 900))
+
+
+def test_runs_share_one_obstacle_history_and_labels(traces):
+    runs = [plots.load_run(t) for t in plots.find_traces(traces)]
+    (group,) = plots.group_runs(runs)
+    assert (group.name, group.seed) == ("scenario1", 1)
+    assert group.shared_world          # common random numbers: the same obstacles for all
+    labels = [r.label for r in group.runs]
+    assert labels == ["proposed, ψ = 100 Mbps", "proposed, ψ = 500 Mbps",
+                      "motion baseline, ψ = 500 Mbps"]
+    assert len({r.colour for r in group.runs}) == 3
+    method, sweep = plots.sweep_runs(group)
+    assert method == "proposed" and [r.psi_Mbps for r in sweep] == [100.0, 500.0]
+
+
+def test_map_agrees_with_recorded_link(traces):
+    """The map's LOS and expected CNR at the robot's position are what the channel saw."""
+    trace = traces / "compare" / "motion" / "trace.mcap"
+    run = plots.load_run(trace)
+    run_id = read_metadata(trace)["run"]["run_id"]
+    links = {m["step"]: m for key, _t, m in read_messages(trace)
+             if p.topic_of(run_id, key) == p.CHANNEL_LINK}
+    sc = run.scenario
+    bs = sc.base_station.position
+    for i, step in enumerate(run.steps):
+        los = plots.los_grid(run.xy[i:i + 1, 0], run.xy[i:i + 1, 1], bs,
+                             run.obstacles_xy[i], run.obstacle_radius_m)
+        assert bool(los[0]) == links[step]["los"], step
+        cnr = plots.expected_cnr_dB(run.xy[i:i + 1, 0], run.xy[i:i + 1, 1], los, bs, sc.channel)
+        assert cnr[0] == pytest.approx(links[step]["path_gain_dB"] - sc.channel.noise_dBm,
+                                       abs=1e-9)
+    assert run.tx_power_W.shape == run.t_s.shape and np.isfinite(run.tx_power_W).all()
+
+
+def test_lowest_seed_by_default(traces, tmp_path):
+    """Runs of two seeds: the default draws the lowest only; all_seeds draws both."""
+    root = tmp_path / "seeds"
+    shutil.copytree(traces / "compare" / "motion", root / "seed1")
+    scenario, _ = load_scenario(SCENARIO1, [("max_duration_s", 0.5), ("seed", 2),
+                                            ("planner.method", "motion_baseline")])
+    Lockstep(scenario, SCENARIO1.read_text(), root / "seed2").run()
+    assert sorted(f.name for f in plots.plot_directory(root)) == [
+        "fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png"]
+    assert sorted(f.name for f in plots.plot_directory(root, all_seeds=True)) == [
+        "fig2_snapshots_scenario1_seed1.png", "fig2_snapshots_scenario1_seed2.png",
+        "fig3_timeseries_scenario1_seed1.png", "fig3_timeseries_scenario1_seed2.png"]
+
+
+def test_no_trace_is_an_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no trace.mcap"):
+        plots.plot_directory(tmp_path)
