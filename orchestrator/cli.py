@@ -70,7 +70,8 @@ def cmd_run(args) -> int:
     progress = None if args.quiet else format_progress(scenario)
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
-                          spawn_services=not args.external_services).run()
+                          spawn_services=not (args.external_services or args.zenoh_config),
+                          zenoh_config_file=args.zenoh_config).run()
     except RunInterrupted as exc:
         print(f"\ncosim run: {exc}; the trace is closed and readable: {out / 'trace.mcap'} "
               f"(fault record {out / 'fault.json'})", file=sys.stderr)
@@ -250,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external-services", action="store_true",
                      help="do not start the services; wait for services started by hand with "
                           "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT`")
+    run.add_argument("--zenoh-config", metavar="FILE",
+                     help="the orchestrator's Zenoh JSON5 configuration (router with TLS and an ACL "
+                          "for services on other hosts: see deploy/); implies --external-services")
     run.add_argument("--quiet", action="store_true", help="no progress line")
     run.add_argument("--json", action="store_true", help="also print the summary as JSON")
     run.set_defaults(func=cmd_run)

@@ -128,7 +128,7 @@ class Lockstep:
     def __init__(self, scenario: Scenario, scenario_text: str, out_dir: Path,
                  run_id: str | None = None, port: int | None = None,
                  progress: Callable[[int, dict], None] | None = None,
-                 spawn_services: bool = True):
+                 spawn_services: bool = True, zenoh_config_file: str | None = None):
         self.scenario = scenario
         self.scenario_text = scenario_text
         self.out_dir = Path(out_dir)
@@ -138,6 +138,7 @@ class Lockstep:
         # False: the services are started by hand (`cosim service NAME --run-id ID
         # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
         self.spawn_services = spawn_services
+        self.zenoh_config_file = zenoh_config_file
         self.procs: dict[str, subprocess.Popen] = {}
         self.rejected: dict[str, int] = {}
         self.current_step: int | None = None
@@ -219,7 +220,9 @@ class Lockstep:
         trace_path = self.out_dir / "trace.mcap"
         fault: RunError | None = None
         try:
-            session = zenoh.open(zenoh_config("router", listen=[endpoint]))
+            session = zenoh.open(zenoh_config(
+                "router", listen=None if self.zenoh_config_file and not self.port else [endpoint],
+                config_file=self.zenoh_config_file))
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
             config_key = p.config_key(self.run_id)
             queryable = session.declare_queryable(

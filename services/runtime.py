@@ -35,13 +35,26 @@ _STOP = "__stop__"
 
 
 def zenoh_config(mode: str, listen: list[str] | None = None,
-                 connect: list[str] | None = None) -> zenoh.Config:
+                 connect: list[str] | None = None, config_file: str | None = None) -> zenoh.Config:
+    """The session configuration of a participant.
+
+    Default (no file): loopback only, no multicast scouting, no ~500 ms scouting wait.
+    With ``config_file`` (a Zenoh JSON5 configuration, e.g. deploy/*.json5 for several
+    hosts with TLS and an ACL) the file is the base, and only the mode and the endpoints
+    given here are set on top of it; an empty ``listen``/``connect`` keeps the file's.
+    """
+    if config_file:
+        config = zenoh.Config.from_file(config_file)
+        config.insert_json5("mode", json.dumps(mode))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(connect))
+        return config
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("listen/endpoints", json.dumps(listen or []))
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
-    # Loopback only: no multicast scouting, no gossip to peers we did not name, and no
-    # ~500 ms scouting wait when opening.
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/delay", "0")
     return config
@@ -58,8 +71,8 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Sce
                        f"within {timeout_s:.0f} s")
 
 
-def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0,
-          parent_pid: int | None = None) -> int:
+def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float = 60.0,
+          parent_pid: int | None = None, config_file: str | None = None) -> int:
     inbox: queue.Queue = queue.Queue()
 
     def stop(_signum, _frame):
@@ -68,7 +81,8 @@ def serve(name: str, run_id: str, endpoint: str, startup_timeout_s: float = 60.0
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
 
-    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
+                                      config_file=config_file))
     try:
         scenario = fetch_scenario(session, run_id, startup_timeout_s)
         component = build_component(name, scenario)
@@ -121,8 +135,12 @@ def main(name: str, argv: list[str] | None = None) -> int:
         description=f"Serve the {name} component of one run over Zenoh (normally started by "
                     "`cosim run`; start it by hand to debug or to run it on another host).")
     parser.add_argument("--run-id", required=True, help="the run's id (keys cosim/<run-id>/...)")
-    parser.add_argument("--endpoint", required=True,
-                        help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--endpoint",
+                        help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447 "
+                             "(required unless --zenoh-config names one)")
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="Zenoh JSON5 configuration to start from (TLS, ACL, several hosts: "
+                             "see deploy/)")
     parser.add_argument("--startup-timeout-s", type=float, default=60.0,
                         help="how long to wait for the orchestrator's scenario (default 60)")
     parser.add_argument("--parent-pid", type=int, default=None,
@@ -130,7 +148,10 @@ def main(name: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         p.check_run_id(args.run_id)
-        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s, args.parent_pid)
+        if not args.endpoint and not args.zenoh_config:
+            parser.error("--endpoint is required without --zenoh-config")
+        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s, args.parent_pid,
+                     args.zenoh_config)
     except (TimeoutError, p.ProtocolError) as exc:
         print(f"cosim service {name}: {exc}", file=sys.stderr)
         return 1
