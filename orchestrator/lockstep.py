@@ -143,6 +143,7 @@ class Lockstep:
         self.rejected: dict[str, int] = {}
         self.current_step: int | None = None
         self._partial: dict[str, dict] = {}   # messages of the step in progress
+        self._last_record_ms = 0.0
 
     # ------------------------------------------------------------------ processes
     def _start_services(self, endpoint: str) -> None:
@@ -248,11 +249,13 @@ class Lockstep:
             for step in range(sc.max_steps + 1):
                 self.current_step = step
                 produced = self._step(session, inbox, step)
+                record_started = time.perf_counter()
                 for topic in p.CYCLE_ORDER:
                     recorder.write(topic, produced[topic])
                     messages.append((topic, produced[topic]))
                 recorder.write(p.ORCHESTRATOR_STATS, produced[p.ORCHESTRATOR_STATS])
                 recorder.flush()
+                self._last_record_ms = (time.perf_counter() - record_started) * 1e3
                 self._partial = {}
                 if self.progress:
                     self.progress(step, produced)
@@ -329,6 +332,8 @@ class Lockstep:
                     encoding=zenoh.Encoding(p.ENCODING))
         pending = {p.TICK, *p.PRODUCER}
         produced: dict[str, dict] = {}
+        # The orchestrator's own work this step (tick, decode, checks), not its waiting.
+        overhead = time.perf_counter() - t0
         deadline = t0 + sc.orchestrator.step_timeout_s
         warn_at = t0 + sc.orchestrator.step_warn_s
         while pending:
@@ -359,6 +364,7 @@ class Lockstep:
                     raise self._died(name, step)
                 continue
             keyexpr, payload = rest
+            work_started = time.perf_counter()
             topic = p.topic_of(self.run_id, keyexpr)
             if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT):
                 continue
@@ -373,10 +379,13 @@ class Lockstep:
             produced[topic] = message
             self._partial[topic] = message
             pending.discard(topic)
+            overhead += time.perf_counter() - work_started
         cycle_ms = (time.perf_counter() - t0) * 1e3
         compute_ms = produced[p.PLANNER_STATS]["solve_ms"] + produced[p.SAFETY_STATS]["qp_ms"]
         stats = p.make(p.ORCHESTRATOR_STATS, step, t_s, {
-            "cycle_ms": cycle_ms, "wait_ms": max(0.0, cycle_ms - compute_ms)})
+            "cycle_ms": cycle_ms, "wait_ms": max(0.0, cycle_ms - compute_ms),
+            # + the recording of the previous step, measured in run()
+            "overhead_ms": overhead * 1e3 + self._last_record_ms})
         # Published for live viewers; recorded from here (its echo is ignored above).
         session.put(p.key(self.run_id, p.ORCHESTRATOR_STATS), p.encode(stats),
                     encoding=zenoh.Encoding(p.ENCODING))

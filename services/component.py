@@ -18,11 +18,12 @@ payload (services/protocol.py) and refuses a message outside the step window (ol
 the newest accepted step minus one, or newer than it plus one) or a second message for a
 (topic, step) it already holds. Refused messages are counted per topic and never reach
 the component; once every reaction of a step has fired, the scheduler publishes
-``<service>/bus/stats`` with the counts so far.
+``<service>/bus/stats`` with the counts so far and the wall-clock time its handlers took.
 """
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
@@ -71,6 +72,7 @@ class Scheduler:
         self.rejected: Counter = Counter()
         self.last_rejection = ""
         self._stats_topic = protocol.bus_stats(component.name)
+        self._compute_ms: dict[int, float] = {}   # wall-clock of the handlers, per step
 
     def reject(self, topic: str, reason: str) -> list:
         self.rejected[topic] += 1
@@ -120,10 +122,13 @@ class Scheduler:
             if offset == 0:
                 t_s = message["t_s"]
         self._fired.add((reaction.name, step))
+        started = time.perf_counter()
         bodies = reaction.handler(step, inputs)
+        self._compute_ms[step] = self._compute_ms.get(step, 0.0) + (time.perf_counter() - started) * 1e3
         out = [(topic, protocol.make(topic, step, t_s, bodies[topic])) for topic in reaction.outputs]
         if all((r.name, step) in self._fired for r in self.component.reactions):
             out.append((self._stats_topic, protocol.make(self._stats_topic, step, t_s, {
+                "compute_ms": self._compute_ms.pop(step, 0.0),
                 "rejected_total": sum(self.rejected.values()),
                 "rejected_by_topic": sorted([t, n] for t, n in self.rejected.items())})))
         return out

@@ -171,7 +171,7 @@ SCHEMAS: dict[str, dict] = {
     SHUTDOWN: {"reason": Str()},
     # The run is ending on a fault: actuators stop (v = omega = 0, no transmission).
     FAULT: {"service": Str(), "kind": Str(), "reason": Str(max_len=4000), "stop": Bool()},
-    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0)},
+    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0), "overhead_ms": Num(0.0)},
     WORLD_STATE: {
         "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-1e6, 1e6)}),
         "buffer_Mb": Num(0.0, 1e9),
@@ -192,7 +192,7 @@ SCHEMAS: dict[str, dict] = {
     SAFETY_COMMAND: {**COMMAND_FIELDS, "intervened": Bool(), "feasible": Bool(),
                      "min_barrier_m2": Num(-1e12, 1e12)},
     SAFETY_STATS: {"qp_ms": Num(0.0), "status": Str()},
-    **{bus_stats(svc): {"rejected_total": Int(0, 2**62),
+    **{bus_stats(svc): {"compute_ms": Num(0.0), "rejected_total": Int(0, 2**62),
                         "rejected_by_topic": List(Tuple((Str(), Int(0, 2**62))), max_len=100)}
        for svc in SERVICES},
     CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0),
