@@ -53,7 +53,10 @@ def _overrides(args) -> list[tuple[str, object]]:
 def cmd_run(args) -> int:
     from orchestrator.scenario import load_scenario
     try:
-        scenario, _resolved = load_scenario(args.scenario, _overrides(args))
+        overrides = _overrides(args)
+        if args.realtime:
+            overrides.append(("orchestrator.realtime", True))
+        scenario, _resolved = load_scenario(args.scenario, overrides)
         if args.run_id is not None:
             p.check_run_id(args.run_id)
     except ScenarioError as exc:
@@ -254,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-config", metavar="FILE",
                      help="the orchestrator's Zenoh JSON5 configuration (router with TLS and an ACL "
                           "for services on other hosts: see deploy/); implies --external-services")
+    run.add_argument("--realtime", action="store_true",
+                     help="pace the cycle to 100 ms of wall-clock time; a planner that misses the "
+                          "deadline (orchestrator.realtime_budget_ms) is replaced by a fallback "
+                          "and counted (default: lockstep as fast as possible)")
     run.add_argument("--quiet", action="store_true", help="no progress line")
     run.add_argument("--json", action="store_true", help="also print the summary as JSON")
     run.set_defaults(func=cmd_run)

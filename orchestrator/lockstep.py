@@ -144,6 +144,13 @@ class Lockstep:
         self.current_step: int | None = None
         self._partial: dict[str, dict] = {}   # messages of the step in progress
         self._last_record_ms = 0.0
+        # Real-time mode: the clock's origin, steps whose planner answer is late (-> when the
+        # deadline passed), and late answers waiting to be recorded (topic, message, lateness).
+        self._t_start: float | None = None
+        self._late_planner: dict[int, float] = {}
+        self._planner_topics = {t for t, svc in p.PRODUCER.items() if svc == "planner"}
+        self.late_messages: list[tuple[str, dict, float]] = []
+        self.lateness_ms: list[float] = []
 
     # ------------------------------------------------------------------ processes
     def _start_services(self, endpoint: str) -> None:
@@ -171,6 +178,12 @@ class Lockstep:
 
     def _died(self, name: str, step: int | None) -> RunError:
         proc = self.procs.get(name)
+        if proc is not None:
+            # Its token can vanish a moment before the process ends and its log is complete.
+            try:
+                proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
         code = proc.poll() if proc else None
         when = "before the run started" if step is None else f"at step {step}"
         tail = _log_tail(self.out_dir / "logs" / f"{name}.log")
@@ -250,10 +263,15 @@ class Lockstep:
                 self.current_step = step
                 produced = self._step(session, inbox, step)
                 record_started = time.perf_counter()
-                for topic in p.CYCLE_ORDER:
-                    recorder.write(topic, produced[topic])
-                    messages.append((topic, produced[topic]))
-                recorder.write(p.ORCHESTRATOR_STATS, produced[p.ORCHESTRATOR_STATS])
+                for topic in (*p.CYCLE_ORDER, p.ORCHESTRATOR_STATS):
+                    if topic in produced:   # real time: a late planner's messages come later
+                        recorder.write(topic, produced[topic])
+                        messages.append((topic, produced[topic]))
+                for topic, message, lateness_ms in self.late_messages:
+                    recorder.write(topic, message)
+                    messages.append((topic, message))
+                    self.lateness_ms.append(lateness_ms)
+                self.late_messages = []
                 recorder.flush()
                 self._last_record_ms = (time.perf_counter() - record_started) * 1e3
                 self._partial = {}
@@ -277,6 +295,8 @@ class Lockstep:
         summary["run_id"] = self.run_id
         summary["status"] = "ok"
         summary["rejected_messages"]["orchestrator"] = dict(self.rejected)
+        if sc.orchestrator.realtime:
+            summary.update(metrics.realtime_summary(messages, self.lateness_ms))
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return RunResult(summary, self.out_dir, trace_path, messages)
 
@@ -326,31 +346,50 @@ class Lockstep:
 
     def _step(self, session: zenoh.Session, inbox: queue.Queue, step: int) -> dict[str, dict]:
         sc = self.scenario
-        t0 = time.perf_counter()
+        orch = sc.orchestrator
         t_s = step * sc.dt_s
+        realtime_deadline = None
+        if orch.realtime:
+            # Pace the cycle to wall-clock time: tick k at start + k dt (at once when behind).
+            if self._t_start is None:
+                self._t_start = time.perf_counter()
+            tick_at = self._t_start + step * sc.dt_s
+            time.sleep(max(0.0, tick_at - time.perf_counter()))
+            realtime_deadline = tick_at + orch.realtime_budget_ms / 1e3
+        t0 = time.perf_counter()
         session.put(p.key(self.run_id, p.TICK), p.encode(p.make(p.TICK, step, t_s, {})),
                     encoding=zenoh.Encoding(p.ENCODING))
         pending = {p.TICK, *p.PRODUCER}
         produced: dict[str, dict] = {}
+        safety_arrival = None
         # The orchestrator's own work this step (tick, decode, checks), not its waiting.
         overhead = time.perf_counter() - t0
-        deadline = t0 + sc.orchestrator.step_timeout_s
-        warn_at = t0 + sc.orchestrator.step_warn_s
+        deadline = t0 + orch.step_timeout_s
+        warn_at = t0 + orch.step_warn_s
         while pending:
             now = time.perf_counter()
+            if realtime_deadline is not None and now >= realtime_deadline and p.SAFETY_COMMAND in pending:
+                # Planner and filter must deliver by now: the filter falls back without the
+                # planner (services/safety/component.py).
+                session.put(p.key(self.run_id, p.DEADLINE), p.encode(p.make(p.DEADLINE, step, t_s, {})),
+                            encoding=zenoh.Encoding(p.ENCODING))
+                realtime_deadline = None
             late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
             if now >= deadline:
-                raise RunError(f"service(s) {', '.join(late)} did not answer step {step} within "
-                               f"{sc.orchestrator.step_timeout_s:g} s (missing: "
-                               f"{', '.join(sorted(pending))})", service=", ".join(late), step=step,
-                               kind="timeout")
+                # The culprit is the first service in cycle order still owing a message;
+                # the ones after it are waiting on it.
+                first = next(t for t in p.CYCLE_ORDER if t in pending)
+                culprit = p.PRODUCER.get(first, "orchestrator")
+                raise RunError(f"service '{culprit}' did not answer step {step} within "
+                               f"{orch.step_timeout_s:g} s (missing: {', '.join(sorted(pending))})",
+                               service=culprit, step=step, kind="timeout")
             if warn_at is not None and now >= warn_at:
                 # The ladder: warn once, then fault at step_timeout_s.
                 print(f"\ncosim: warning: step {step}: still waiting for {', '.join(late)} after "
-                      f"{sc.orchestrator.step_warn_s:g} s (fault at {sc.orchestrator.step_timeout_s:g} s)",
+                      f"{orch.step_warn_s:g} s (fault at {orch.step_timeout_s:g} s)",
                       file=sys.stderr, flush=True)
                 warn_at = None
-            wake = deadline if warn_at is None else min(deadline, warn_at)
+            wake = min(t for t in (deadline, warn_at, realtime_deadline) if t is not None)
             try:
                 kind, *rest = inbox.get(timeout=max(0.001, min(wake - now, 0.2)))
             except queue.Empty:
@@ -373,19 +412,39 @@ class Lockstep:
             except p.ProtocolError:
                 self.rejected[topic] = self.rejected.get(topic, 0) + 1
                 continue
+            if topic in self._planner_topics and message["step"] in self._late_planner:
+                # A planner answer that missed its real-time deadline: kept, with its lateness.
+                missed_at = self._late_planner[message["step"]]
+                self.late_messages.append((topic, message, (work_started - missed_at) * 1e3))
+                continue
             if message["step"] != step or topic in produced:
                 self.rejected[topic] = self.rejected.get(topic, 0) + 1
                 continue
             produced[topic] = message
             self._partial[topic] = message
             pending.discard(topic)
+            if topic == p.SAFETY_COMMAND:
+                safety_arrival = work_started
+                if message["nominal_source"] != "planner":
+                    # The step goes on without the planner; its answer is recorded when it comes.
+                    missing = self._planner_topics & pending
+                    pending -= missing
+                    self._late_planner[step] = work_started
             overhead += time.perf_counter() - work_started
         cycle_ms = (time.perf_counter() - t0) * 1e3
-        compute_ms = produced[p.PLANNER_STATS]["solve_ms"] + produced[p.SAFETY_STATS]["qp_ms"]
+        compute_ms = (produced[p.PLANNER_STATS]["solve_ms"] if p.PLANNER_STATS in produced else math.nan) \
+            + produced[p.SAFETY_STATS]["qp_ms"]
+        if orch.realtime:
+            budget_end = self._t_start + step * sc.dt_s + orch.realtime_budget_ms / 1e3
+            slack_ms = (budget_end - safety_arrival) * 1e3
+        else:
+            slack_ms = metrics.DEADLINE_MS - compute_ms
         stats = p.make(p.ORCHESTRATOR_STATS, step, t_s, {
-            "cycle_ms": cycle_ms, "wait_ms": max(0.0, cycle_ms - compute_ms),
+            "cycle_ms": cycle_ms,
+            "wait_ms": max(0.0, cycle_ms - compute_ms) if math.isfinite(compute_ms) else cycle_ms,
             # + the recording of the previous step, measured in run()
-            "overhead_ms": overhead * 1e3 + self._last_record_ms})
+            "overhead_ms": overhead * 1e3 + self._last_record_ms,
+            "slack_ms": slack_ms if math.isfinite(slack_ms) else -1e9})
         # Published for live viewers; recorded from here (its echo is ignored above).
         session.put(p.key(self.run_id, p.ORCHESTRATOR_STATS), p.encode(stats),
                     encoding=zenoh.Encoding(p.ENCODING))

@@ -122,10 +122,34 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
         "cbf_infeasible": sum(1 for c in cmds if not c["feasible"]),
         "planner_failures": sum(1 for k in sorted(steps) if p.PLANNER_COMMAND in steps[k]
                                 and not steps[k][p.PLANNER_COMMAND]["solver_ok"]),
+        "fallback_commands": sum(1 for c in cmds if c["nominal_source"] != "planner"),
         "solve_ms": _percentiles(solve),
         "qp_ms": _percentiles(qp),
         "deadline_misses": sum(1 for c in compute if c > DEADLINE_MS),
         "rejected_messages": rejected,
+    }
+
+
+def realtime_summary(messages, lateness_ms: list[float]) -> dict:
+    """Real-time mode: deadline misses are steps whose filter answered without the planner
+    (fallback) or after the deadline; lateness is measured when the late answer arrives."""
+    steps = group_by_step(messages)
+    fallbacks = [k for k in sorted(steps) if p.SAFETY_COMMAND in steps[k]
+                 and steps[k][p.SAFETY_COMMAND]["nominal_source"] != "planner"]
+    slack = [steps[k][p.ORCHESTRATOR_STATS]["slack_ms"] for k in sorted(steps)
+             if p.ORCHESTRATOR_STATS in steps[k]]
+    late_filter = [k for k in sorted(steps) if p.ORCHESTRATOR_STATS in steps[k]
+                   and steps[k][p.ORCHESTRATOR_STATS]["slack_ms"] < 0]
+    return {
+        "realtime": True,
+        "deadline_misses": len(set(fallbacks) | set(late_filter)),
+        "fallback_steps": fallbacks,
+        "fallback_sources": {src: sum(1 for k in fallbacks
+                                      if steps[k][p.SAFETY_COMMAND]["nominal_source"] == src)
+                             for src in ("previous_plan", "brake")},
+        "lateness_ms": _percentiles(lateness_ms),
+        "slack_ms": {"min": min(slack) if slack else None,
+                     "median": float(np.median(slack)) if slack else None},
     }
 
 
@@ -147,4 +171,10 @@ def format_summary(s: dict) -> str:
     if sm["median"] is not None:
         lines.append(f"  compute  planner solve median {sm['median']:.1f} ms, p95 {sm['p95']:.1f} ms, "
                      f"max {sm['max']:.1f} ms; {s['deadline_misses']} steps over {DEADLINE_MS:.0f} ms")
+    if s.get("realtime"):
+        late = s["lateness_ms"]
+        lines.append(f"  realtime {s['deadline_misses']} deadline misses ({s['fallback_sources']}), "
+                     f"min slack {s['slack_ms']['min']:.1f} ms"
+                     + (f", planner late by median {late['median']:.1f} ms, max {late['max']:.1f} ms"
+                        if late["median"] is not None else ""))
     return "\n".join(lines)

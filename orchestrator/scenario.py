@@ -16,6 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import Iterable
 
+from services.channel.trace import resolve_scenario_trace
 from services.settings import Scenario, ScenarioError
 
 
@@ -78,6 +79,7 @@ def load_scenario(path: str | Path, overrides: Iterable[tuple[str, object]] = ()
         for key, value in overrides:
             apply_override(data, key, value)
         scenario = Scenario.from_dict(data)
+        scenario = resolve_scenario_trace(scenario, Path(path).parent)  # docs/traces.md
     except ScenarioError as exc:
         raise exc.with_source(str(path)) from None
     return scenario, scenario.to_dict()

@@ -35,10 +35,19 @@ Handler = Callable[[int, dict], dict]
 
 @dataclass(frozen=True)
 class Reaction:
+    """Fires once per step when all its inputs are there.
+
+    With a ``deadline`` topic, it also fires when that topic's message for the step arrives
+    and only ``optional`` inputs are still missing (the handler then sees them absent):
+    this is how the safety filter applies a fallback when the planner misses a real-time
+    deadline.
+    """
     name: str
     inputs: tuple[tuple[str, int], ...]
     outputs: tuple[str, ...]
     handler: Handler
+    deadline: str | None = None
+    optional: tuple[str, ...] = ()
 
 
 class Component:
@@ -49,7 +58,8 @@ class Component:
 
     @property
     def reads(self) -> frozenset[str]:
-        return frozenset(topic for r in self.reactions for topic, _ in r.inputs)
+        return frozenset([topic for r in self.reactions for topic, _ in r.inputs]
+                         + [r.deadline for r in self.reactions if r.deadline])
 
     @property
     def writes(self) -> tuple[str, ...]:
@@ -102,12 +112,14 @@ class Scheduler:
             self._prune()
         out: list[tuple[str, dict]] = []
         for reaction in self.component.reactions:
+            if reaction.deadline == topic:
+                out.extend(self._try(reaction, step, at_deadline=True))
             for offset_topic, offset in reaction.inputs:
                 if offset_topic == topic:
                     out.extend(self._try(reaction, step - offset))
         return out
 
-    def _try(self, reaction: Reaction, step: int) -> list[tuple[str, dict]]:
+    def _try(self, reaction: Reaction, step: int, at_deadline: bool = False) -> list[tuple[str, dict]]:
         if step < 0 or (reaction.name, step) in self._fired:
             return []
         inputs = {}
@@ -117,10 +129,14 @@ class Scheduler:
                 continue
             message = self._inputs.get((topic, step + offset))
             if message is None:
+                if at_deadline and topic in reaction.optional:
+                    continue
                 return []
             inputs[topic] = message
             if offset == 0:
                 t_s = message["t_s"]
+        if t_s is None:
+            return []
         self._fired.add((reaction.name, step))
         started = time.perf_counter()
         bodies = reaction.handler(step, inputs)

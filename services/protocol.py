@@ -36,6 +36,7 @@ ROOT = "cosim"
 TICK = "orchestrator/tick"
 SHUTDOWN = "orchestrator/shutdown"
 FAULT = "orchestrator/fault"
+DEADLINE = "orchestrator/deadline"   # real-time mode: the step's compute deadline has passed
 ORCHESTRATOR_STATS = "orchestrator/stats"
 WORLD_STATE = "world/state"
 CHANNEL_LINK = "channel/link"
@@ -169,9 +170,12 @@ COMMAND_FIELDS = {"v_mps": Num(-100.0, 100.0), "omega_radps": Num(-100.0, 100.0)
 SCHEMAS: dict[str, dict] = {
     TICK: {},
     SHUTDOWN: {"reason": Str()},
+    DEADLINE: {},
     # The run is ending on a fault: actuators stop (v = omega = 0, no transmission).
     FAULT: {"service": Str(), "kind": Str(), "reason": Str(max_len=4000), "stop": Bool()},
-    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0), "overhead_ms": Num(0.0)},
+    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0), "overhead_ms": Num(0.0),
+                         # real-time mode: deadline - arrival of safety/command (negative: late)
+                         "slack_ms": Num(-1e9, 1e9)},
     WORLD_STATE: {
         "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-1e6, 1e6)}),
         "buffer_Mb": Num(0.0, 1e9),
@@ -185,11 +189,14 @@ SCHEMAS: dict[str, dict] = {
     CHANNEL_LINK: {"los": Bool(), "distance_m": Num(0.0, 1e7), "path_gain_dB": Num(-1e4, 1e4),
                    "fading_dB": Num(-1e4, 1e4), "cnr_dB": Num(-1e4, 1e4)},
     PLANNER_COMMAND: {**COMMAND_FIELDS, "plan": List(XY, max_len=1001),
+                      "plan_v_mps": List(Num(-100.0, 100.0), max_len=1000),
+                      "plan_omega_radps": List(Num(-100.0, 100.0), max_len=1000),
                       "plan_rate_Mbps": List(RATE, max_len=1000),
                       "plan_buffer_Mb": List(Num(-1e9, 1e9), max_len=1001),
                       "solver_ok": Bool()},
     PLANNER_STATS: {"solve_ms": Num(0.0), "iterations": Int(0, 10**9), "status": Str()},
     SAFETY_COMMAND: {**COMMAND_FIELDS, "intervened": Bool(), "feasible": Bool(),
+                     "nominal_source": Str(),
                      "min_barrier_m2": Num(-1e12, 1e12)},
     SAFETY_STATS: {"qp_ms": Num(0.0), "status": Str()},
     **{bus_stats(svc): {"compute_ms": Num(0.0), "rejected_total": Int(0, 2**62),

@@ -26,9 +26,14 @@ class PlannerComponent(Component):
 
     def on_state(self, step: int, inputs: dict) -> dict:
         out = self.planner.make_step(p.observation_of(inputs[p.WORLD_STATE]))
+        # The whole predicted input sequence: the safety filter's real-time fallback uses
+        # its next input when the planner misses a deadline.
+        plan_inputs = self.planner.last_plan_inputs
         return {
             p.PLANNER_COMMAND: {**p.command_body(out.command),
                                 "plan": [[float(x), float(y)] for x, y in out.plan_xy],
+                                "plan_v_mps": [float(v) for v in plan_inputs[:, 0]],
+                                "plan_omega_radps": [float(w) for w in plan_inputs[:, 1]],
                                 "plan_rate_Mbps": [float(r) for r in out.plan_rate_Mbps],
                                 "plan_buffer_Mb": [float(b) for b in out.plan_buffer_Mb],
                                 "solver_ok": bool(out.success)},

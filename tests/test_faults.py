@@ -1,0 +1,164 @@
+"""Fault injection with real processes: late, frozen and flooded services; bad input on the bus.
+
+Every test checks that no process it started is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from orchestrator.lockstep import Lockstep, RunError
+from orchestrator.recorder import read_messages
+from orchestrator.scenario import load_scenario
+from services import protocol as p
+from services.runtime import zenoh_config
+
+
+def _non_stats(trace, run_id):
+    return [(p.topic_of(run_id, k), t, m) for k, t, m in read_messages(trace)
+            if not p.is_stats(p.topic_of(run_id, k))]
+
+
+def test_realtime_planner_late_falls_back_and_is_recorded(short_scenario_file, tmp_path,
+                                                          no_leftover_processes):
+    scenario, _ = load_scenario(short_scenario_file(duration=3.0), [("orchestrator.realtime", True)])
+    run = None
+    frozen = {}
+
+    def freeze_planner(step, _produced):
+        # Freeze the planner for 0.35 s right after step 10: steps 11.. miss their deadline.
+        if step == 10:
+            pid = run.procs["planner"].pid
+            os.kill(pid, signal.SIGSTOP)
+            frozen["at"] = time.perf_counter()
+            threading.Timer(0.35, os.kill, (pid, signal.SIGCONT)).start()
+
+    run = Lockstep(scenario, "", tmp_path / "rt", progress=freeze_planner)
+    started = time.perf_counter()
+    result = run.run()
+    wall = time.perf_counter() - started
+    s = result.summary
+    assert s["steps"] == 30 and s["realtime"]
+    assert wall >= 3.0                        # paced: 30 steps of 100 ms
+    assert s["deadline_misses"] >= 2
+    assert set(s["fallback_steps"]) >= {11, 12}
+    assert sum(s["fallback_sources"].values()) == len(s["fallback_steps"])
+    assert s["lateness_ms"]["max"] > 50.0     # measured when the late answers came
+    assert s["collisions"] == 0
+    msgs = {(m["step"], p.topic_of(run.run_id, k)): m for k, _, m in read_messages(result.trace_path)}
+    for step in s["fallback_steps"]:
+        assert msgs[(step, p.SAFETY_COMMAND)]["nominal_source"] in ("previous_plan", "brake")
+        assert msgs[(step, p.ORCHESTRATOR_STATS)]["slack_ms"] <= 90.0
+    # every step has its slack on the stats key
+    assert all((k, p.ORCHESTRATOR_STATS) in msgs for k in range(31))
+
+
+def test_sigstop_is_caught_by_the_deadline_and_sigcont_changes_nothing(short_scenario_file, tmp_path,
+                                                                       no_leftover_processes):
+    scenario, _ = load_scenario(short_scenario_file(duration=5.0),
+                                [("orchestrator.step_timeout_s", 1.5), ("orchestrator.step_warn_s", 0.5)])
+    run = None
+
+    def freeze(step, _produced):
+        if step == 5:
+            os.kill(run.procs["safety"].pid, signal.SIGSTOP)
+            threading.Timer(3.0, lambda: os.kill(run.procs["safety"].pid, signal.SIGCONT)
+                            if run.procs["safety"].poll() is None else None).start()
+
+    run = Lockstep(scenario, "", tmp_path / "stop", progress=freeze)
+    started = time.perf_counter()
+    with pytest.raises(RunError, match="safety") as err:
+        run.run()
+    assert err.value.kind == "timeout" and err.value.step == 6
+    assert time.perf_counter() - started < 30
+    time.sleep(3.2)   # the SIGCONT comes after the end: nothing happens, nothing is left
+    steps = {m["step"] for _, _, m in read_messages(tmp_path / "stop" / "trace.mcap")}
+    assert steps == set(range(7))
+    faults = [m for k, _, m in read_messages(tmp_path / "stop" / "trace.mcap") if k.endswith(p.FAULT)]
+    assert faults and faults[0]["stop"] and faults[0]["service"] == "safety"
+
+
+@pytest.mark.parametrize("victim", ["world", "channel", "planner", "safety"])
+def test_sigkill_of_any_service_ends_the_run_within_two_cycles(short_scenario_file, tmp_path, victim,
+                                                               no_leftover_processes):
+    import random
+    scenario, _ = load_scenario(short_scenario_file(duration=5.0))
+    strike_at = random.Random(victim).randint(2, 20)
+    run = None
+    killed = {}
+
+    def strike(step, _produced):
+        if step == strike_at:
+            os.kill(run.procs[victim].pid, signal.SIGKILL)
+            killed["t"] = time.perf_counter()
+
+    run = Lockstep(scenario, "", tmp_path / victim, progress=strike)
+    with pytest.raises(RunError, match=f"'{victim}'") as err:
+        run.run()
+    noticed = time.perf_counter() - killed["t"]
+    assert err.value.kind == "died" and err.value.step in (strike_at + 1, strike_at + 2)
+    assert noticed < 3.0   # includes waiting for the exit status and stopping the others
+    assert all(proc.poll() is not None for proc in run.procs.values())
+    steps = {m["step"] for _, _, m in read_messages(tmp_path / victim / "trace.mcap")}
+    assert set(range(strike_at + 1)) <= steps
+
+
+def _flood(endpoint: str, run_id: str, stop: threading.Event, counts: dict):
+    """Publish 1,000 malformed or foreign messages on each input key of the run."""
+    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        good = p.make(p.TICK, 0, 0.0, {})
+        bad_payloads = [
+            b"\xc1", b"not msgpack", msgpack.packb([1, 2]), msgpack.packb({"v": 1}),
+            msgpack.packb({**good, "v": p.PROTOCOL_VERSION + 7}),           # another version
+            msgpack.packb({**good, "step": 10**6}),                          # future step
+            msgpack.packb({**good, "t_s": float("nan")}),                    # NaN
+            msgpack.packb({"v": 1, "step": 0, "t_s": 0.0, "robot": "x"}),    # wrong schema
+        ]
+        topics = [p.TICK, p.WORLD_STATE, p.CHANNEL_LINK, p.PLANNER_COMMAND, p.SAFETY_COMMAND, p.CHANNEL_TX]
+        for i in range(1000):
+            if stop.is_set():
+                break
+            for topic in topics:
+                session.put(p.key(run_id, topic), bad_payloads[i % len(bad_payloads)])
+                session.put(p.key("another-run", topic), p.encode(good))   # foreign run id
+                counts[topic] = counts.get(topic, 0) + 1
+            time.sleep(0.001)
+    finally:
+        session.close()
+
+
+def test_flood_of_malformed_messages_changes_nothing(short_scenario_file, tmp_path, no_leftover_processes):
+    path = short_scenario_file(duration=2.0)
+    scenario, _ = load_scenario(path)
+    clean = Lockstep(scenario, "", tmp_path / "clean", run_id="flood").run()
+    from orchestrator.lockstep import free_port
+    port = free_port()
+    stop, counts = threading.Event(), {}
+    flooder = None
+
+    def start_flood(step, _produced):
+        nonlocal flooder
+        if step == 0:
+            flooder = threading.Thread(target=_flood, args=(f"tcp/127.0.0.1:{port}", "flood", stop, counts))
+            flooder.start()
+
+    try:
+        flooded = Lockstep(scenario, "", tmp_path / "flooded", run_id="flood", port=port,
+                           progress=start_flood).run()
+    finally:
+        stop.set()
+        if flooder:
+            flooder.join(timeout=30)
+    assert _non_stats(clean.trace_path, "flood") == _non_stats(flooded.trace_path, "flood")
+    rejected = flooded.summary["rejected_messages"]
+    total = sum(n for per in rejected.values() for n in per.values())
+    assert total > 0
+    assert sum(rejected["world"].values()) > 0 and sum(rejected["safety"].values()) > 0
