@@ -80,7 +80,7 @@ def run_one(spec: RunSpec, version: str) -> dict:
 
     Top-level and picklable: it runs in a pool process or on a Dask worker.
     """
-    from orchestrator.lockstep import Lockstep, RunError
+    from orchestrator.lockstep import Lockstep, RunError, RunInterrupted
     scenario, resolved = load_scenario(spec.scenario_path, spec.overrides)
     key = run_key(resolved, version)
     out = Path(spec.out_dir)
@@ -99,6 +99,8 @@ def run_one(spec: RunSpec, version: str) -> dict:
     try:
         result = Lockstep(scenario, text, out).run()
         summary = {**result.summary, **base, "status": "ok"}
+    except RunInterrupted:
+        raise   # Ctrl-C: stop the batch, do not go on with the next run
     except RunError as exc:
         summary = {**base, "scenario": scenario.name, "method": scenario.planner.method,
                    "seed": scenario.seed, "status": "failed", "error": str(exc)}

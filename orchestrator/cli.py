@@ -1,6 +1,7 @@
 """`cosim`: run scenarios of the mmWave co-simulator.
 
     cosim run SCENARIO.toml [--method M] [--seed S] [--psi-Mbps X] [--set key=value]... [--out DIR]
+    cosim compare | sweep | plot | scenario random | trace import | trace export | trace recover
     cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
 
 Exit codes: 0 success, 1 the run failed (a service died or timed out), 2 bad input
@@ -36,6 +37,8 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
                         metavar="SECTION.KEY=VALUE",
                         help="override any scenario key (repeatable), e.g. --set safety.enabled=false "
                              "or --set obstacles.0.noise_std_m=0.05; see docs/scenarios.md")
+    from orchestrator.traces import add_channel_trace_argument
+    add_channel_trace_argument(parser)
 
 
 def _overrides(args) -> list[tuple[str, object]]:
@@ -47,7 +50,8 @@ def _overrides(args) -> list[tuple[str, object]]:
         out.append(("seed", args.seed))
     if args.psi_Mbps is not None:
         out.append(("buffer.psi_Mbps", args.psi_Mbps))
-    return out
+    from orchestrator.traces import apply_channel_trace_option
+    return apply_channel_trace_option(out, getattr(args, "channel_trace", None))
 
 
 def cmd_run(args) -> int:
@@ -216,6 +220,19 @@ def cmd_sweep(args) -> int:
     return EXIT_RUN_FAILED if failed else EXIT_OK
 
 
+def cmd_trace_recover(args) -> int:
+    from orchestrator.recorder import recover
+    src = Path(args.file)
+    if not src.is_file():
+        print(f"cosim trace recover: {src}: no such file", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    dst = Path(args.out) if args.out else src.with_suffix(".recovered.mcap")
+    counts = recover(src, dst)
+    end = "the file ended cleanly" if counts["clean_end"] else f"stopped at a damaged tail ({counts['error']})"
+    print(f"wrote {dst}: {counts['messages']} messages, {counts['metadata']} metadata records; {end}")
+    return EXIT_OK
+
+
 def cmd_plot(args) -> int:
     from orchestrator.plots import plot_directory
     try:
@@ -328,6 +345,18 @@ def build_parser() -> argparse.ArgumentParser:
     rnd.add_argument("--seed", type=int, required=True, help="family seed (also the scenario's seed)")
     rnd.add_argument("--out", required=True, help="TOML file to write")
     rnd.set_defaults(func=cmd_scenario_random)
+
+    from orchestrator.traces import add_trace_commands
+    trace = add_trace_commands(sub)
+    trace_sub = next(a for a in trace._actions if isinstance(a, argparse._SubParsersAction))
+    rec = trace_sub.add_parser(
+        "recover", help="rebuild a readable MCAP from a trace whose writer was killed",
+        description="A writer killed mid-run (SIGKILL, power loss) leaves an MCAP without its "
+                    "summary section that readers refuse. This copies every intact schema, "
+                    "channel, message and metadata record into a new, finished file.")
+    rec.add_argument("file", metavar="FILE", help="the damaged .mcap")
+    rec.add_argument("--out", help="the recovered file (default FILE with .recovered.mcap)")
+    rec.set_defaults(func=cmd_trace_recover)
 
     service = sub.add_parser("service", help="serve one component (started by `cosim run`)",
                              add_help=False)

@@ -226,17 +226,15 @@ class Lockstep:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for stale in ("summary.json", "fault.json"):
             (self.out_dir / stale).unlink(missing_ok=True)
-        port = self.port or free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
+        listen = self._listen_endpoints()
+        endpoint = ", ".join(listen)
         inbox: queue.Queue = queue.Queue()
         session = recorder = None
         messages: list[tuple[str, dict]] = []
         trace_path = self.out_dir / "trace.mcap"
         fault: RunError | None = None
         try:
-            session = zenoh.open(zenoh_config(
-                "router", listen=None if self.zenoh_config_file and not self.port else [endpoint],
-                config_file=self.zenoh_config_file))
+            session = zenoh.open(zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
             config_key = p.config_key(self.run_id)
             queryable = session.declare_queryable(
@@ -256,8 +254,10 @@ class Lockstep:
             if self.spawn_services:
                 self._start_services(endpoint)
             else:
-                print(f"waiting for services: cosim service NAME --run-id {self.run_id} "
-                      f"--endpoint {endpoint}", file=sys.stderr, flush=True)
+                how = (f"--zenoh-config <its config> (router at {endpoint})" if self.zenoh_config_file
+                       else f"--endpoint {endpoint}")
+                print(f"waiting for services: cosim service NAME --run-id {self.run_id} {how}",
+                      file=sys.stderr, flush=True)
             self._wait_ready(inbox)
             for step in range(sc.max_steps + 1):
                 self.current_step = step
@@ -322,6 +322,19 @@ class Lockstep:
             recorder.write(p.FAULT, stop)
             recorder.add_metadata("fault", {k: str(v) for k, v in record.items()})
         (self.out_dir / "fault.json").write_text(json.dumps(record, indent=2) + "\n")
+
+    def _listen_endpoints(self) -> list[str]:
+        """Where the router listens: loopback on a free (or the given) port by default; with
+        a configuration file, the file's endpoints, with the port replaced if one is given."""
+        if not self.zenoh_config_file:
+            return [f"tcp/127.0.0.1:{self.port or free_port()}"]
+        listen = json.loads(zenoh.Config.from_file(self.zenoh_config_file).get_json("listen/endpoints"))
+        if isinstance(listen, dict):   # per-mode form {"router": [...], ...}
+            listen = listen.get("router", [])
+        if self.port:
+            # "tls/0.0.0.0:7447#iface=..." -> "tls/0.0.0.0:PORT"
+            listen = [e.split("#")[0].rsplit(":", 1)[0] + f":{self.port}" for e in listen]
+        return list(listen)
 
     def _wait_ready(self, inbox: queue.Queue) -> None:
         deadline = time.monotonic() + self.scenario.orchestrator.startup_timeout_s

@@ -34,7 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
-from services.channel.trace import DB_LIMIT, TraceError, read_csv_trace, read_mcap_trace
+from services.channel.trace import DB_LIMIT, TraceError, read_mcap_trace
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 RESAMPLE_METHODS = ("worst", "mean-linear")

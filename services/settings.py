@@ -225,12 +225,12 @@ class PlannerSettings:
     solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
                                        "with the warm start gives ~3 iterations per step)",
                                  lo=1e-12, hi=1.0, lo_open=True)
-    warm_start_mu_init: float = _f(1e-6, "initial barrier parameter of a warm-started solve "
+    warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",
                                    lo=1e-12, hi=1.0, lo_open=True)
-    cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step, after "
-                                        "a reset or a failure): from no warm start the "
-                                        "nonconvex problem can need a few hundred",
+    cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
+                                        "after reset()): from no warm start the nonconvex "
+                                        "problem can need a few hundred iterations",
                                   lo=1, hi=100000)
 
 
@@ -259,6 +259,12 @@ class OrchestratorSettings:
                                  "after this wall-clock time", lo=0.001, hi=3600.0)
     step_timeout_s: float = _f(15.0, "a service that has not answered a step within this "
                                      "wall-clock time ends the run (fault)", lo=0.01, hi=3600.0)
+    realtime: bool = _f(False, "pace the cycle to dt of wall-clock time (cosim run --realtime); "
+                               "false: lockstep as fast as possible")
+    realtime_budget_ms: float = _f(90.0, "real-time mode: planner and filter must deliver within "
+                                         "this time after the tick, or the filter falls back "
+                                         "(previous plan's next input, else braking)",
+                                   lo=1.0, hi=1e5)
     startup_timeout_s: float = _f(120.0, "time allowed for all services to become ready",
                                   lo=0.1, hi=3600.0)
 

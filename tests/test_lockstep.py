@@ -209,7 +209,11 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     with pytest.raises(Exception):
         list(read_messages(trace))          # no summary section: not readable as it is
     counts = recover(trace, tmp_path / "recovered.mcap")
-    assert counts["messages"] > 0 and counts["metadata"] >= 2
+    assert counts["messages"] > 0 and counts["metadata"] >= 2 and not counts["clean_end"]
+    cli = subprocess.run([sys.executable, "-m", "orchestrator.cli", "trace", "recover", str(trace),
+                          "--out", str(tmp_path / "cli.mcap")], capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 0 and f"{counts['messages']} messages" in cli.stdout
+    assert list(read_messages(tmp_path / "cli.mcap")) == list(read_messages(tmp_path / "recovered.mcap"))
     msgs = list(read_messages(tmp_path / "recovered.mcap"))
     assert len(msgs) == counts["messages"]
     steps = sorted({m["step"] for _, _, m in msgs})

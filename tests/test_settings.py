@@ -39,7 +39,7 @@ def test_overrides():
     ("planner.horizon=3.5", "planner.horizon", "integer"),
     ("robot.goal=[1, 2, 3]", "robot.goal", "array of 2"),
     ("safety.enabled=1", "safety.enabled", "true or false"),
-    ("channel.kind=trace", "channel.kind", "allowed values"),
+    ("channel.kind=measured", "channel.kind", "allowed values"),
     ("buffer.nonsense=1", "buffer.nonsense", "unknown key"),
     ("robot.goal=[20, 5]", "robot.goal", "inside the workspace"),
     ("obstacles.7.radius_m=1", "obstacles.7.radius_m", "index"),

@@ -1,5 +1,9 @@
 """Channel service: the link at the robot's true position, then the transmission.
 
+``channel.kind`` chooses the core: "model" (services/channel/model.py: path loss and Rician
+fading) or "trace" (services/channel/trace.py: a measured channel, docs/traces.md). Both
+publish the same keys and fields.
+
 Reads:  world/state (k); channel/link (k) and safety/command (k) for the transmission
 Writes: channel/link (k), channel/tx (k)
 """
@@ -8,6 +12,7 @@ from __future__ import annotations
 
 from services import protocol as p
 from services.channel.model import ChannelModel, Link
+from services.channel.trace import TraceChannel
 from services.component import Component, Reaction
 from services.settings import Scenario
 
@@ -16,7 +21,8 @@ class ChannelComponent(Component):
     name = "channel"
 
     def __init__(self, scenario: Scenario):
-        self.model = ChannelModel(scenario)
+        trace = scenario.channel.kind == "trace"
+        self.model = TraceChannel(scenario) if trace else ChannelModel(scenario)
         self.reactions = (
             Reaction("link", ((p.WORLD_STATE, 0),), (p.CHANNEL_LINK,), self.on_state),
             Reaction("tx", ((p.WORLD_STATE, 0), (p.CHANNEL_LINK, 0), (p.SAFETY_COMMAND, 0)),
