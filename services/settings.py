@@ -221,7 +221,9 @@ class PlannerSettings:
     rate_deadband_Mbps: float = _f(1.0, "a planned rate below this is sent as 0 (the interior-"
                                         "point solution of 'send nothing' is ~1e-5 Mbps, which "
                                         "would count as sending)", lo=0.0, hi=1e4)
-    max_iterations: int = _f(100, "solver iteration limit per step", lo=1, hi=10000)
+    max_iterations: int = _f(100, "iteration limit of a warm-started solve (every step but "
+                                  "the first); at the limit the planner falls back to its "
+                                  "previous plan", lo=1, hi=10000)
     solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
                                        "with the warm start gives ~3 iterations per step)",
                                  lo=1e-12, hi=1.0, lo_open=True)

@@ -8,14 +8,14 @@ Problem solved at step k (paper's symbols; j indexes the prediction, z_0 = z_k)
     z_j = [x_j, y_j, theta_j, L_j],   u_j = [v_j, omega_j, R_j]
 
     min  sum_{j=0}^{N-2} l_a,j + sum_{j=0}^{N-1} (l_u,j + l_z,j + l_g,j + delta P_T,j)
-         + l_z,N + l_g,N + w_s * (sum of slacks)
+         + l_z,N + l_g,N + w_P sum s_P + w_L sum s_L + w_c sum s_c
     s.t. z_{j+1} = f(z_j, u_j):  x+ = x + v cos(theta) dt,  y+ = y + v sin(theta) dt,
                                  theta+ = theta + omega dt,  L+ = L + (psi - R) dt
          u_min <= u_j <= u_max                       (v, omega; R in [0, R_max_HW])
          a_min dt <= u_j - u_{j-1} <= a_max dt,  j = 0..N-1, u_{-1} = u_prev (last command)
-         R_j <= R_max_P(E[gamma_j]) + s_P,j                            (soft)
+         R_j <= R_max_P(E[gamma_j]) + s_P,j,  j = 0..N-1                 (soft)
          -s_L,j <= L_j <= L_max + s_L,j,  j = 1..N                       (soft)
-         |p_j - c_o,j|^2 >= r_safe^2 - s_c,j,  j = 1..N, every obstacle o (soft)
+         |p_j - c_o,j|^2 >= (r_safe + m_c)^2 - s_c,j,  j = 1..N, all o   (soft)
          x_min <= x_j <= x_max,  y_min <= y_j <= y_max,  j = 1..N        (hard)
          s >= 0
 
@@ -44,41 +44,66 @@ Methods (Sec. V)
 
 Interpretation decisions (besides MODEL.md's)
 - Reference path: the straight segment start -> goal, time-indexed from the mission start:
-  p_j^ref = start + min(v_ref (t_k + j dt), |goal - start|) * unit(goal - start). The
-  reference therefore keeps moving when the robot lags (e.g. after a detour).
+  p_j^ref = start + min(v_ref (t_k + j dt), |goal - start|) * unit(goal - start), with
+  t_k = obs.t_s. The reference therefore keeps moving when the robot lags (a detour).
 - l_a follows the paper's index range (j = 0..N-2: no cost on u_0 - u_prev); the rate
   limit on u_0 - u_prev is a hard constraint.
 - The obstacle, buffer and workspace constraints apply from j = 1: z_0 is measured and
   cannot be changed. R_max_P applies from j = 0 (u_0 is sent from z_0).
-- One slack per stage and constraint kind (shared by all obstacles of a stage), L1
-  penalty w_s = planner.slack_weight (an exact penalty: zero unless infeasible).
+- Soft constraints: one slack per stage and kind (shared by a stage's obstacles), L1
+  penalties (exact: zero unless the constraint cannot be met) with separate weights:
+  w_P = planner.power_slack_weight per Gbps, w_L = planner.slack_weight per Mb,
+  w_c = planner.collision_slack_weight per m^2. The R_max_P constraint is soft for the
+  proposed method too: entering a predicted shadow with R at psi, the 1 Gb/s^2 rate
+  limit cannot bring R under R_max_P in one step.
+- m_c = planner.collision_margin_m: the safety filter's HOCBF uses r_safe + its own
+  margin; a plan touching r_safe would be corrected at every step.
+- A planned rate below planner.rate_deadband_Mbps is sent as 0: the interior point
+  returns ~1e-5 Mbps for "send nothing", which the world would count as sending.
 - The workspace bound is widened only when the measured position is already outside
   it (then the hard bound would make the problem infeasible by itself).
+- Obstacle slots: one per scenario obstacle; observed obstacles beyond that number are
+  dropped farthest first, missing ones are switched off (active flag 0).
 
-Numerics (NOTES-solvers.md)
+Numerics (NOTES-solvers.md, and measured on scenarios 1 and 2 in closed loop)
 - Scaled units inside the NLP: R in Gbps, buffer in Mb, power in W, slacks in the units of
-  their constraint (Gbps, Mb, m^2).
+  their constraint (Gbps, Mb, m^2). Ipopt's own gradient-based scaling is off: with the
+  slack penalties it divided the objective by ~100 and the motion terms fell below the
+  tolerance.
 - Power in the log domain: 1/gamma = exp(-gamma_dB ln10/10), 2^(R/B) - 1 = expm1(R ln2/B),
   and R_max_P = (B/ln 2) softplus(gamma_dB ln10/10 + ln(P_max / c)) with
   c = ln(5 p_BER)/(-1.5): no log of (2^(R/B) - 1), no overflow across 1e0..1e7 of CNR.
 - The logistic is written 0.5 (1 + tanh(x/2)): exp(-x) overflows for obstacles far from
   the segment and would give NaN derivatives.
-- Ipopt with the exact Hessian; from the second step a primal-dual warm start from the
-  previous solution shifted by one stage, warm_start_init_point, small mu_init. Decision
-  vector and constraint rows are laid out stage by stage so the shift is a block copy.
+- Ipopt, exact Hessian, single-threaded MUMPS; no time limit (a wall-clock limit would
+  make the output depend on the machine's load). Step 0 is a cold solve from a
+  reference-tracking rollout (up to planner.cold_max_iterations). Every later step is a
+  primal-dual warm start from the previous solution shifted by one stage
+  (warm_start_init_point, mu_init = planner.warm_start_mu_init), adaptive barrier update,
+  'acceptable' exit after 3 iterations below 1e-2. Decision vector and constraint rows are
+  laid out stage by stage, so the shift is a block copy.
+- A failed solve (iteration limit, NaN) returns the fallback command, but the next step
+  still warm-starts from the returned iterate: it is usually close, and continuing from it
+  converges over the next steps where a cold restart would need hundreds of iterations.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
 
-import casadi as ca
-import numpy as np
+# Single-threaded solver (determinism; and the services share two cores): Ipopt's MUMPS
+# calls CasADi's bundled OpenBLAS, which otherwise starts one thread per core. It reads
+# this when the Ipopt plugin is loaded, i.e. at the first nlpsol below.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from services.settings import Scenario
-from services.types import Command, Observation
+import casadi as ca  # noqa: E402
+import numpy as np  # noqa: E402
+
+from services.settings import Scenario  # noqa: E402
+from services.types import Command, Observation  # noqa: E402
 
 _LN2 = math.log(2.0)
 _LN10_OVER_10 = math.log(10.0) / 10.0
@@ -149,9 +174,10 @@ class NmpcPlanner:
         """Forget the warm start (the next solve is cold)."""
         # Primal-dual start (w, lam_x, lam_g) for the next solve, already shifted one stage.
         self._guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        # Input sequence of the last successful plan, shifted to the next step (fallback),
-        # and how many steps of it are left.
+        # The not yet applied inputs of the last successful plan (the fallback).
         self._fallback_inputs: np.ndarray | None = None
+        # Full predicted input sequence [v, omega, R_Mbps] (N x 3) of the last solve.
+        self.last_plan_inputs: np.ndarray | None = None
 
     def make_step(self, obs: Observation) -> PlannerOutput:
         """Solve the NMPC at the observed state and return u_0 and the plan."""
@@ -192,7 +218,6 @@ class NmpcPlanner:
         # that a plan never shows e.g. -1e-5 Mbps.
         rates_Mbps = (np.clip(inputs[:, 2], 0.0, self.rate_max_Gbps) * 1000.0
                       if self.rate_is_free else np.full(self.N, self.scenario.buffer.psi_Mbps))
-        # Full predicted input sequence [v, omega, R_Mbps] (N x 3), for diagnostics and tests.
         self.last_plan_inputs = np.column_stack([inputs[:, 0], inputs[:, 1], rates_Mbps])
 
         if success:
@@ -204,13 +229,16 @@ class NmpcPlanner:
             self._fallback_inputs = self._fallback_inputs[1:]
         else:
             u0 = self._braking_input(obs)
-        if finite:
-            # Also after a failure (iteration limit): the iterate is usually close, and
+        if finite and (success or status == "Maximum_Iterations_Exceeded"
+                       or self._guess is None):
+            # Also after hitting the iteration limit: the iterate is usually close, and
             # continuing from it converges over the next steps; a cold restart would
             # need hundreds of iterations.
             self._guess = (self._shift_primal(w), self._shift_blocks(lam_x, self.n_w_block),
                            self._shift_blocks(lam_g, self.n_g_block))
         elif self._guess is not None:
+            # Other failures (restoration failed, NaN): the iterate may be anywhere; keep
+            # shifting the previous start instead.
             x_prev, lx_prev, lg_prev = self._guess
             self._guess = (self._shift_primal(x_prev), self._shift_blocks(lx_prev, self.n_w_block),
                            self._shift_blocks(lg_prev, self.n_g_block))
@@ -233,6 +261,10 @@ class NmpcPlanner:
         s = self.scenario.planner.reference_speed_mps * (t_s + self.dt * np.arange(self.N + 1))
         s = np.clip(s, 0.0, self._path_length_m)
         return self._ref_start[None, :] + s[:, None] * self._path_unit[None, :]
+
+    def expected_cnr_dB(self, obs: Observation, x_m: float, y_m: float) -> float:
+        """The prediction model's E[gamma] (dB) at (x, y) for the obstacles of ``obs``."""
+        return float(self._cnr_fun(x_m, y_m, self._parameters(obs)))
 
     # ------------------------------------------------------------------ channel model
     def _expected_cnr_dB(self, x, y, obstacle_centres, obstacle_params):
@@ -284,7 +316,11 @@ class NmpcPlanner:
         w = ca.SX.sym("w", self.n_w)
         p = ca.SX.sym("p", n_p)
 
-        # Parameter vector layout.
+        # Decision vector w: N stage blocks [u_j, z_{j+1}, slacks_j] (z_0 is a parameter).
+        # Constraint rows g: N stage blocks [dynamics (4), rate limits (nu), R_max_P (0/1),
+        # buffer (0/2), obstacles (n_obs)]. Stage-wise blocks make the warm-start shift a
+        # block copy, for the primal and for both duals.
+        # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.
         z_init = p[0:_NZ]
         u_prev = p[_NZ:_NZ + 3]
         off = _NZ + 3
@@ -386,7 +422,11 @@ class NmpcPlanner:
         self._ubg = np.tile(ubg_block, N)
 
         nlp = {"x": w, "p": p, "f": cost, "g": g}
-        self._nlp = nlp
+        # E[gamma] in dB at a point for the obstacles of p at j = 0 (diagnostics, tests).
+        px, py = ca.SX.sym("x"), ca.SX.sym("y")
+        centres, params_o = obstacles_at(0)
+        self._cnr_fun = ca.Function("expected_cnr_dB", [px, py, p],
+                                    [self._expected_cnr_dB(px, py, centres, params_o)])
         base = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
             "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
@@ -395,6 +435,14 @@ class NmpcPlanner:
             # divide the objective by ~100 (the slack penalties have large gradients), so
             # that the motion terms fall below the tolerance: more iterations, worse plans.
             "ipopt.nlp_scaling_method": "none",
+            # Measured in closed loop (scenarios 1 and 2): the adaptive barrier update and
+            # an 'acceptable' exit (scaled error < 1e-2 for 3 iterations) cut the tail of
+            # the iteration counts (p90 ~40 -> ~18, no iteration-limit failures) at a
+            # median cost of one or two iterations. The warm start shifts the active set
+            # (a new stage at the end, an intervention of the safety filter), and with the
+            # monotone update and a tiny mu Ipopt crawls along the bounds.
+            "ipopt.mu_strategy": "adaptive",
+            "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3,
             "error_on_fail": False,
         }
         warm = dict(base)
@@ -409,7 +457,6 @@ class NmpcPlanner:
         })
         self._solver_cold = ca.nlpsol("nmpc_cold", "ipopt", nlp, base)
         self._solver_warm = ca.nlpsol("nmpc_warm", "ipopt", nlp, warm)
-        self._n_p = n_p
 
     # ------------------------------------------------------------------ numeric inputs
     def _initial_state(self, obs: Observation) -> np.ndarray:
@@ -425,8 +472,9 @@ class NmpcPlanner:
         margin = self.scenario.planner.blocking_margin_m
         obstacles = sorted(obs.obstacles, key=lambda o: (
             (o.x_m - obs.pose.x_m) ** 2 + (o.y_m - obs.pose.y_m) ** 2, o.id))
-        # The NLP has one slot per scenario obstacle: keep the nearest, pad the rest
-        # with inactive slots (placed at the robot, but their rows are switched off).
+        # The NLP has one slot per scenario obstacle: keep the nearest, fill the rest
+        # with inactive slots (active = 0 switches their rows and their shadow off; the
+        # position, 1 km away, only keeps the arithmetic tame).
         obstacle_rows = []
         for o in range(self.n_obs):
             if o < len(obstacles):
@@ -468,10 +516,10 @@ class NmpcPlanner:
         return states
 
     def _cold_guess(self, obs: Observation) -> np.ndarray:
-        """Track the reference waypoints within the input and rate limits, keep the rate.
+        """Start of a cold solve: track the reference within the input and rate limits.
 
-        A dynamics-exact start near the likely solution: from a standing start Ipopt needs
-        far fewer iterations (and does not stall in the obstacle nonconvexity) from here.
+        Dynamics-exact (states rolled out from the measured state), the rate held. Closer
+        to the solution than standing still, so fewer iterations in the nonconvex problem.
         """
         u = np.clip(self._previous_input(obs), self.input_lo, self.input_hi)
         u = np.array([u[0], u[1], u[2] if self.rate_is_free else self.psi_Gbps])
@@ -503,7 +551,7 @@ class NmpcPlanner:
         """Drop stage 0, repeat the last input and extend the state by one step of f."""
         blocks = w.reshape(self.N, self.n_w_block).copy()
         shifted = np.vstack([blocks[1:], blocks[-1:]])
-        last_u = blocks[-1, :self.nu]
+        last_u = blocks[-1, :self.nu].copy()
         last_z = blocks[-1, self.nu:self.nu + _NZ]
         shifted[-1, self.nu:self.nu + _NZ] = self._rollout(last_z, last_u[None, :])[0]
         return shifted.ravel()
@@ -519,9 +567,9 @@ class NmpcPlanner:
         u = np.array([u0[0], u0[1], u0[2] if self.rate_is_free else self.psi_Gbps])
         lo = np.maximum(self.input_lo, u_prev - self.input_step)
         hi = np.minimum(self.input_hi, u_prev + self.input_step)
-        # An empty interval (previous input out of bounds) resolves to the bounds.
         if self.rate_is_free and u[2] * 1000.0 < self.scenario.planner.rate_deadband_Mbps:
             u[2] = 0.0
+        # An empty interval (previous input out of bounds) resolves to the bounds.
         u = np.clip(np.clip(u, lo, np.maximum(lo, hi)), self.input_lo, self.input_hi)
         rate_Mbps = float(u[2] * 1000.0) if self.rate_is_free else self.scenario.buffer.psi_Mbps
         return Command(v_mps=float(u[0]), omega_radps=float(u[1]), rate_Mbps=rate_Mbps)

@@ -1,0 +1,284 @@
+"""NMPC planner core (services/planner/nmpc.py) on hand-made observations.
+
+Each test builds a small scenario, feeds the planner observations and checks the plan
+itself (not a closed loop): what it sends across a predicted shadow, that it respects the
+bounds, the rate limits and the workspace, that it is deterministic and that the
+fixed-rate baselines send psi.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planner.nmpc import NmpcPlanner, PlannerOutput
+from services.settings import Scenario
+from services.types import Command, Observation, Obstacle, Pose
+
+PSI = 500.0
+TOL = 1e-6
+
+# A static person at (4.5, 4.0) seen from the base station at (0, 0) shadows the straight
+# path y = 5 for x in about [5.3, 5.9] (a window of a few steps at the robot's speed).
+SHADOW_OBSTACLE = {"position": [4.5, 4.0], "velocity": [0.0, 0.0], "radius_m": 0.2,
+                   "noise_std_m": 0.0}
+
+
+def make_scenario(method="proposed", horizon=30, obstacles=(SHADOW_OBSTACLE,), **extra):
+    data = {
+        "name": "nmpc-test",
+        "robot": {"start": [0.5, 5.0, 0.0], "goal": [9.5, 5.0]},
+        "base_station": {"position": [0.0, 0.0]},
+        "obstacles": [dict(o) for o in obstacles],
+        "planner": {"method": method, "horizon": horizon},
+    }
+    for key, value in extra.items():
+        section, _, name = key.partition("__")
+        if name:
+            data.setdefault(section, {})[name] = value
+        else:
+            data[section] = value
+    return Scenario.from_dict(data)
+
+
+def observation(scenario, x, y, theta, v, buffer_Mb=400.0, rate_Mbps=PSI, step=0,
+                t_s=None, omega=0.0):
+    """The robot cruising along the reference: t_s puts the reference waypoint at x."""
+    if t_s is None:
+        t_s = max(x - scenario.robot.start[0], 0.0) / scenario.planner.reference_speed_mps
+    obstacles = tuple(Obstacle(id=i, x_m=o.position[0], y_m=o.position[1], vx_mps=o.velocity[0],
+                               vy_mps=o.velocity[1], radius_m=o.radius_m)
+                      for i, o in enumerate(scenario.obstacles))
+    return Observation(step=step, t_s=t_s, pose=Pose(x, y, theta), buffer_Mb=buffer_Mb,
+                       last_command=Command(v, omega, rate_Mbps), obstacles=obstacles)
+
+
+def blocked(scenario, x, y, shrink_m=0.0):
+    """True LOS test of the world: the segment BS -> robot crosses an obstacle disc."""
+    bx, by = scenario.base_station.position
+    for o in scenario.obstacles:
+        cx, cy = o.position
+        ex, ey = x - bx, y - by
+        t = min(max(((cx - bx) * ex + (cy - by) * ey) / (ex * ex + ey * ey), 0.0), 1.0)
+        if math.hypot(cx - bx - t * ex, cy - by - t * ey) < o.radius_m - shrink_m:
+            return True
+    return False
+
+
+def assert_plan_admissible(planner: NmpcPlanner, out: PlannerOutput, obs: Observation):
+    sc = planner.scenario
+    rb, ch = sc.robot, sc.channel
+    inputs = planner.last_plan_inputs                      # [v, omega, R_Mbps], j = 0..N-1
+    assert inputs.shape == (sc.planner.horizon, 3)
+    assert np.all(inputs[:, 0] >= rb.v_min_mps - TOL) and np.all(inputs[:, 0] <= rb.v_max_mps + TOL)
+    assert np.all(np.abs(inputs[:, 1]) <= rb.omega_max_radps + TOL)
+    assert np.all(inputs[:, 2] >= 0.0) and np.all(inputs[:, 2] <= ch.rate_max_Mbps + TOL)
+    prev = np.array([obs.last_command.v_mps, obs.last_command.omega_radps,
+                     obs.last_command.rate_Mbps])
+    steps = np.diff(np.vstack([prev, inputs]), axis=0)
+    limits = np.array([rb.accel_max_mps2, rb.alpha_max_radps2, ch.rate_accel_max_Mbps2]) * sc.dt_s
+    if sc.planner.method != "proposed":
+        limits[2] = np.inf                                 # R is not a decision variable
+    assert np.all(np.abs(steps) <= limits * (1 + 1e-6) + TOL), np.abs(steps).max(axis=0)
+    x_min, x_max, y_min, y_max = sc.workspace
+    xy = np.array(out.plan_xy)
+    assert len(xy) == sc.planner.horizon + 1 and len(out.plan_buffer_Mb) == len(xy)
+    assert len(out.plan_rate_Mbps) == sc.planner.horizon
+    assert np.all(xy[1:, 0] >= x_min - TOL) and np.all(xy[1:, 0] <= x_max + TOL)
+    assert np.all(xy[1:, 1] >= y_min - TOL) and np.all(xy[1:, 1] <= y_max + TOL)
+    # The command is the plan's u_0 and lies within one rate-limit step of the last command.
+    c = out.command
+    assert abs(c.v_mps - prev[0]) <= limits[0] + TOL and abs(c.omega_radps - prev[1]) <= limits[1] + TOL
+    assert c.v_mps == pytest.approx(inputs[0, 0], abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def shadow_plans():
+    """Proposed and motion-baseline plans from x = 3, the shadow ~2.5 m ahead."""
+    plans = {}
+    for method in ("proposed", "motion_baseline"):
+        sc = make_scenario(method)
+        planner = NmpcPlanner(sc)
+        obs = observation(sc, 3.0, 5.0, 0.0, v=0.8)
+        out = planner.make_step(obs)
+        plans[method] = (sc, planner, obs, out)
+    return plans
+
+
+def test_proposed_stops_sending_in_a_predicted_shadow_and_empties_the_buffer_before(shadow_plans):
+    sc, planner, obs, out = shadow_plans["proposed"]
+    assert out.success, out.status
+    xy = out.plan_xy
+    # Rate R_j is sent from position j. Deep inside the shadow (5 cm inside the disc's edge).
+    inside = [j for j in range(sc.planner.horizon) if blocked(sc, *xy[j], shrink_m=0.05)]
+    assert len(inside) >= 3, "the plan must cross the shadow for the test to mean anything"
+    rates = np.array(out.plan_rate_Mbps)
+    assert rates[inside].max() < 0.02 * PSI, rates[inside]
+    # Before the shadow it sends above psi (pre-empties the buffer for the window).
+    before = rates[:inside[0]]
+    assert before.mean() > PSI and before.max() > 1.2 * PSI, before
+    # ... so that the buffer fills up inside the window without overflowing.
+    buffer = np.array(out.plan_buffer_Mb)
+    assert buffer[inside[0]] < obs.buffer_Mb
+    assert buffer.max() <= sc.buffer.max_Mb + 1e-3 and buffer.min() >= -1e-3
+    assert_plan_admissible(planner, out, obs)
+
+
+def test_motion_baseline_sends_psi_through_the_shadow(shadow_plans):
+    sc, planner, obs, out = shadow_plans["motion_baseline"]
+    assert out.success, out.status
+    inside = [j for j in range(sc.planner.horizon) if blocked(sc, *out.plan_xy[j], shrink_m=0.05)]
+    assert len(inside) >= 3
+    assert out.plan_rate_Mbps == (PSI,) * sc.planner.horizon
+    assert out.command.rate_Mbps == PSI
+    assert_plan_admissible(planner, out, obs)
+
+
+def test_prediction_model_sees_the_shadow(shadow_plans):
+    """E[gamma] blends LOS/NLOS: ~NLOS deep in the shadow, ~LOS well outside it."""
+    sc, planner, obs, _ = shadow_plans["proposed"]
+    ch = sc.channel
+    d = math.hypot(5.6, 5.0)
+    nlos = ch.nlos_C_dB - 10 * ch.nlos_eta * math.log10(d) - ch.noise_dBm
+    los = ch.los_C_dB - 10 * ch.los_eta * math.log10(d) - ch.noise_dBm
+    assert blocked(sc, 5.6, 5.0, shrink_m=0.1)
+    assert planner.expected_cnr_dB(obs, 5.6, 5.0) == pytest.approx(nlos, abs=0.5)
+    d = math.hypot(3.0, 5.0)
+    los = ch.los_C_dB - 10 * ch.los_eta * math.log10(d) - ch.noise_dBm
+    assert planner.expected_cnr_dB(obs, 3.0, 5.0) == pytest.approx(los, abs=0.1)
+    assert los == pytest.approx(85 - 25 * math.log10(d))  # MODEL.md CNR decision
+
+
+def test_fixed_rate_methods_send_psi_even_inside_a_shadow():
+    for method in ("comm_baseline", "motion_baseline"):
+        sc = make_scenario(method)
+        planner = NmpcPlanner(sc)
+        # Standing in the shadow: psi <= R_max_P is infeasible here, only the slack helps.
+        obs = observation(sc, 5.6, 5.0, 0.0, v=0.5)
+        out = planner.make_step(obs)
+        assert out.success, (method, out.status)
+        assert out.command.rate_Mbps == PSI
+        assert out.plan_rate_Mbps == (PSI,) * sc.planner.horizon
+        assert all(b == pytest.approx(obs.buffer_Mb) for b in out.plan_buffer_Mb)
+        assert_plan_admissible(planner, out, obs)
+
+
+def test_rate_limits_hold_from_an_extreme_previous_input():
+    """u_prev at the bounds: the whole plan keeps |u_j - u_{j-1}| <= a dt, from u_prev."""
+    sc = make_scenario("proposed", horizon=20)
+    planner = NmpcPlanner(sc)
+    obs = observation(sc, 2.0, 5.0, 0.3, v=1.5, omega=-0.5, rate_Mbps=1200.0, buffer_Mb=100.0)
+    out = planner.make_step(obs)
+    assert out.success, out.status
+    assert_plan_admissible(planner, out, obs)
+    # The rate can only come down 100 Mbps per step from 1200.
+    assert out.command.rate_Mbps >= 1100.0 - TOL
+
+
+def test_plan_stays_in_the_workspace_when_heading_out_of_it():
+    """A narrow corridor y in [4.5, 5.5]: heading up-right at 1 m/s, the plan must turn."""
+    sc = make_scenario("proposed", horizon=30, obstacles=(), workspace=[0.0, 10.0, 4.5, 5.5])
+    planner = NmpcPlanner(sc)
+    obs = observation(sc, 2.0, 5.0, 0.8, v=1.0)
+    out = planner.make_step(obs)
+    assert out.success, out.status
+    assert_plan_admissible(planner, out, obs)
+    ys = np.array(out.plan_xy)[:, 1]
+    assert ys.max() > 5.2   # the bound was in play (straight on it would leave at ~5.5)
+
+
+def rollout(planner: NmpcPlanner, steps: int):
+    """A short loop in the exact model: the next observation is the plan's z_1.
+
+    Returns the observations and the outputs.
+    """
+    sc = planner.scenario
+    obs = observation(sc, 0.5, 5.0, 0.0, v=0.0, t_s=0.0)
+    observations, outs = [], []
+    for k in range(steps):
+        out = planner.make_step(obs)
+        observations.append(obs)
+        outs.append(out)
+        x, y = out.plan_xy[1]
+        c = out.command
+        theta = obs.pose.theta_rad + c.omega_radps * sc.dt_s
+        buffer = obs.buffer_Mb + (sc.buffer.psi_Mbps - c.rate_Mbps) * sc.dt_s
+        obs = Observation(step=k + 1, t_s=(k + 1) * sc.dt_s, pose=Pose(x, y, theta),
+                          buffer_Mb=buffer, last_command=c, obstacles=obs.obstacles)
+    return observations, outs
+
+
+def decision(out: PlannerOutput):
+    """Everything of an output except the wall-clock time."""
+    return (out.command, out.plan_xy, out.plan_buffer_Mb, out.plan_rate_Mbps, out.iterations,
+            out.status, out.success)
+
+
+def test_deterministic_two_fresh_planners_give_identical_outputs():
+    sc = make_scenario("proposed", horizon=20)
+    observations, outs_a = rollout(NmpcPlanner(sc), 8)
+    assert all(o.success for o in outs_a)
+    b = NmpcPlanner(sc)
+    outs_b = [b.make_step(obs) for obs in observations]
+    assert [decision(o) for o in outs_a] == [decision(o) for o in outs_b]
+    # reset() forgets the warm start: the next solve is the cold one of a fresh planner.
+    b.reset()
+    assert decision(b.make_step(observations[0])) == decision(outs_a[0])
+
+
+def test_warm_start_makes_later_steps_cheap():
+    sc = make_scenario("proposed", horizon=30)
+    planner = NmpcPlanner(sc)
+    _, outs = rollout(planner, 12)
+    assert all(o.success for o in outs)
+    assert np.median([o.iterations for o in outs[1:]]) <= 10
+    assert all(o.solve_ms > 0 for o in outs)
+
+
+def test_failed_solve_returns_an_admissible_fallback():
+    # One iteration is never enough: every solve fails.
+    sc = make_scenario("proposed", horizon=20, planner={"method": "proposed", "horizon": 20,
+                                                          "max_iterations": 1,
+                                                          "cold_max_iterations": 1})
+    planner = NmpcPlanner(sc)
+    obs = observation(sc, 2.0, 5.0, 0.0, v=1.2, rate_Mbps=800.0)
+    out = planner.make_step(obs)
+    assert not out.success and out.status
+    # No previous plan: brake (v and omega toward 0 within one rate-limit step), keep R.
+    assert out.command.v_mps == pytest.approx(1.2 - 0.1)
+    assert out.command.omega_radps == 0.0 and out.command.rate_Mbps == pytest.approx(800.0)
+
+    # With a previous good plan, a failure sends that plan's next input.
+    good = NmpcPlanner(make_scenario("proposed", horizon=20))
+    first = good.make_step(obs)
+    assert first.success
+    planned_next = good.last_plan_inputs[1]
+    good._solver_warm = planner._solver_warm          # the 1-iteration solver: fails
+    nxt = Observation(step=1, t_s=obs.t_s + 0.1, pose=Pose(*first.plan_xy[1], 0.0),
+                      buffer_Mb=first.plan_buffer_Mb[1], last_command=first.command,
+                      obstacles=obs.obstacles)
+    out = good.make_step(nxt)
+    assert not out.success
+    assert out.command.v_mps == pytest.approx(planned_next[0], abs=1e-9)
+    assert out.command.rate_Mbps == pytest.approx(planned_next[2], abs=1e-6)
+
+
+def test_unknown_extra_obstacles_keep_the_nearest():
+    sc = make_scenario("proposed", horizon=10)
+    planner = NmpcPlanner(sc)
+    obs = observation(sc, 3.0, 5.0, 0.0, v=0.8)
+    far = Obstacle(id=7, x_m=9.0, y_m=9.0, vx_mps=0.0, vy_mps=0.0, radius_m=0.25)
+    extra = Observation(step=0, t_s=obs.t_s, pose=obs.pose, buffer_Mb=obs.buffer_Mb,
+                        last_command=obs.last_command, obstacles=obs.obstacles + (far,))
+    assert planner.make_step(extra).command == NmpcPlanner(sc).make_step(obs).command
+
+
+def test_solver_prints_nothing(capfd):
+    sc = make_scenario("proposed", horizon=10)
+    planner = NmpcPlanner(sc)
+    planner.make_step(observation(sc, 3.0, 5.0, 0.0, v=0.8))
+    captured = capfd.readouterr()
+    assert captured.out == "" and captured.err == ""
+
