@@ -162,3 +162,24 @@ def test_flood_of_malformed_messages_changes_nothing(short_scenario_file, tmp_pa
     total = sum(n for per in rejected.values() for n in per.values())
     assert total > 0
     assert sum(rejected["world"].values()) > 0 and sum(rejected["safety"].values()) > 0
+
+
+def test_infeasible_planner_and_filter_fall_back_and_are_counted(short_scenario_file, tmp_path,
+                                                                 no_leftover_processes):
+    """Constructed on purpose: an obstacle standing on the robot's start (the CBF-QP has no
+    admissible command that keeps h >= 0) and a planner limited to one iteration (its solves
+    fail). The run goes on; both fallbacks fire and are counted."""
+    path = short_scenario_file(duration=1.0)
+    scenario, _ = load_scenario(path, [
+        ("obstacles.0.position", [0.6, 5.0]), ("obstacles.0.velocity", [-0.3, 0.0]),
+        ("obstacles.0.noise_std_m", 0.0),
+        ("planner.max_iterations", 1), ("planner.cold_max_iterations", 1)])
+    result = Lockstep(scenario, "", tmp_path / "infeasible").run()
+    s = result.summary
+    assert s["steps"] == 10                        # the run went on
+    assert s["planner_failures"] >= 5
+    assert s["cbf_infeasible"] >= 1
+    cmds = [m for t, m in result.messages if t == p.SAFETY_COMMAND]
+    for c in cmds:   # whatever happened, the applied command respects the input bounds
+        assert scenario.robot.v_min_mps - 1e-9 <= c["v_mps"] <= scenario.robot.v_max_mps + 1e-9
+        assert abs(c["omega_radps"]) <= scenario.robot.omega_max_radps + 1e-9
