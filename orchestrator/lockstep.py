@@ -144,6 +144,7 @@ class Lockstep:
         self.current_step: int | None = None
         self._partial: dict[str, dict] = {}   # messages of the step in progress
         self._last_record_ms = 0.0
+        self._publishers: dict[str, zenoh.Publisher] = {}
         # Real-time mode: the clock's origin, steps whose planner answer is late (-> when the
         # deadline passed), and late answers waiting to be recorded (topic, message, lateness).
         self._t_start: float | None = None
@@ -323,6 +324,14 @@ class Lockstep:
             recorder.add_metadata("fault", {k: str(v) for k, v in record.items()})
         (self.out_dir / "fault.json").write_text(json.dumps(record, indent=2) + "\n")
 
+    def _publish(self, session: zenoh.Session, topic: str, message: dict) -> None:
+        """Put on a publisher declared once per topic (cheaper than session.put per call)."""
+        pub = self._publishers.get(topic)
+        if pub is None:
+            pub = self._publishers[topic] = session.declare_publisher(
+                p.key(self.run_id, topic), encoding=zenoh.Encoding(p.ENCODING))
+        pub.put(p.encode(message))
+
     def _listen_endpoints(self) -> list[str]:
         """Where the router listens: loopback on a free (or the given) port by default; with
         a configuration file, the file's endpoints, with the port replaced if one is given."""
@@ -370,8 +379,7 @@ class Lockstep:
             time.sleep(max(0.0, tick_at - time.perf_counter()))
             realtime_deadline = tick_at + orch.realtime_budget_ms / 1e3
         t0 = time.perf_counter()
-        session.put(p.key(self.run_id, p.TICK), p.encode(p.make(p.TICK, step, t_s, {})),
-                    encoding=zenoh.Encoding(p.ENCODING))
+        self._publish(session, p.TICK, p.make(p.TICK, step, t_s, {}))
         pending = {p.TICK, *p.PRODUCER}
         produced: dict[str, dict] = {}
         safety_arrival = None
@@ -384,8 +392,7 @@ class Lockstep:
             if realtime_deadline is not None and now >= realtime_deadline and p.SAFETY_COMMAND in pending:
                 # Planner and filter must deliver by now: the filter falls back without the
                 # planner (services/safety/component.py).
-                session.put(p.key(self.run_id, p.DEADLINE), p.encode(p.make(p.DEADLINE, step, t_s, {})),
-                            encoding=zenoh.Encoding(p.ENCODING))
+                self._publish(session, p.DEADLINE, p.make(p.DEADLINE, step, t_s, {}))
                 realtime_deadline = None
             late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
             if now >= deadline:
@@ -459,8 +466,7 @@ class Lockstep:
             "overhead_ms": overhead * 1e3 + self._last_record_ms,
             "slack_ms": slack_ms if math.isfinite(slack_ms) else -1e9})
         # Published for live viewers; recorded from here (its echo is ignored above).
-        session.put(p.key(self.run_id, p.ORCHESTRATOR_STATS), p.encode(stats),
-                    encoding=zenoh.Encoding(p.ENCODING))
+        self._publish(session, p.ORCHESTRATOR_STATS, stats)
         produced[p.ORCHESTRATOR_STATS] = stats
         return produced
 

@@ -233,6 +233,8 @@ def _check(spec, value, path: str) -> None:
     elif isinstance(spec, List):
         if not isinstance(value, (list, tuple)) or len(value) > spec.max_len:
             raise ProtocolError(f"{path}: expected a list of at most {spec.max_len} items")
+        if _numbers_ok(spec.item, value):
+            return   # fast path for the long numeric lists of a plan
         for i, item in enumerate(value):
             _check(spec.item, item, f"{path}[{i}]")
     elif isinstance(spec, Tuple):
@@ -242,6 +244,24 @@ def _check(spec, value, path: str) -> None:
             _check(s, item, f"{path}[{i}]")
     else:  # pragma: no cover - a schema bug, not bad input
         raise TypeError(f"unknown spec {spec!r}")
+
+
+def _numbers_ok(item_spec, values) -> bool:
+    """True when every value is a finite in-range number (or [x, y] pair of them).
+
+    Only a fast path: False sends the list through the general check, which then names the
+    offending item."""
+    if isinstance(item_spec, Num):
+        lo, hi = item_spec.lo, item_spec.hi
+        return all(type(v) in (float, int) and lo <= v <= hi for v in values) and \
+            all(math.isfinite(v) for v in values)
+    if isinstance(item_spec, Tuple) and all(isinstance(s, Num) for s in item_spec.items):
+        n = len(item_spec.items)
+        specs = item_spec.items
+        return all(type(pair) in (list, tuple) and len(pair) == n
+                   and all(type(v) in (float, int) and s.lo <= v <= s.hi and math.isfinite(v)
+                           for v, s in zip(pair, specs)) for pair in values)
+    return False
 
 
 def _check_fields(fields: dict, value, path: str) -> None:

@@ -113,3 +113,19 @@ def test_scheduler_fires_once_when_all_inputs_are_there():
     assert out[-1][1]["rejected_total"] == 5
     assert out[-1][1]["rejected_by_topic"] == [[p.TICK, 4], [p.WORLD_STATE, 1]]
     assert calls[-1] == (2, [p.CHANNEL_TX, p.TICK])
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, True, "1.0", None, 1e7])
+def test_bad_items_in_long_numeric_lists_are_rejected(bad):
+    body = {"v_mps": 0.1, "omega_radps": 0.0, "rate_Mbps": 500.0,
+            "plan": [[0.5 + 0.1 * j, 5.0] for j in range(31)],
+            "plan_v_mps": [0.1] * 30, "plan_omega_radps": [0.0] * 30,
+            "plan_rate_Mbps": [500.0] * 30, "plan_buffer_Mb": [400.0] * 31, "solver_ok": True}
+    good = p.make(p.PLANNER_COMMAND, 1, 0.1, body)
+    assert p.decode(p.PLANNER_COMMAND, p.encode(good)) == good
+    for field, item in (("plan_v_mps", bad), ("plan", [0.5, bad])):
+        msg = dict(good)
+        msg[field] = list(good[field])
+        msg[field][17] = item
+        with pytest.raises(p.ProtocolError, match=rf"{field}\[17\]"):
+            p.decode(p.PLANNER_COMMAND, msgpack.packb(msg))
