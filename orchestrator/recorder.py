@@ -8,11 +8,18 @@ The conversion is lossless for our messages (numbers, booleans, strings, lists, 
 The scenario (the file as written, and the resolved settings) and the package versions
 are MCAP metadata records. The writer flushes a chunk after every step, so a crash loses
 at most the step in progress.
+
+Encoding and writing happen on a writer thread, off the orchestrator's critical path: the
+orchestrator hands over the step's messages and goes on with the next tick while the
+thread writes and flushes them (a few tenths of a millisecond); ``close`` drains the queue
+before finishing the file. Errors on the writer thread are raised on the next call.
 """
 
 from __future__ import annotations
 
 import json
+import queue
+import threading
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Iterator
@@ -79,7 +86,42 @@ class Recorder:
         self._writer.add_metadata("versions", {**package_versions(),
                                                "protocol": str(p.PROTOCOL_VERSION)})
         self._writer.add_metadata("run", {"run_id": run_id, **(extra_metadata or {})})
+        self._writer.flush()
         self._closed = False
+        self._jobs: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ writer thread
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            if self._error is not None:
+                continue   # keep draining; the error is reported to the caller
+            try:
+                kind, *args = job
+                if kind == "msg":
+                    self._write_now(*args)
+                elif kind == "meta":
+                    self._writer.add_metadata(*args)
+                elif kind == "flush":
+                    self._writer.flush()
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                self._error = exc
+
+    def _raise_pending(self) -> None:
+        if self._error is not None:
+            raise RuntimeError(f"writing {self.path} failed: {self._error}") from self._error
+
+    def _write_now(self, topic: str, message: dict) -> None:
+        log_time = int(round(message["t_s"] * 1e9))
+        self._sequence += 1
+        self._writer.add_message(self._channel(topic), log_time=log_time,
+                                 data=json.dumps(message).encode(), publish_time=log_time,
+                                 sequence=self._sequence)
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
@@ -89,25 +131,30 @@ class Recorder:
                 topic=p.key(self.run_id, topic), message_encoding="json", schema_id=schema_id)
         return self._channels[topic]
 
+    # ------------------------------------------------------------------ API (any thread)
     def write(self, topic: str, message: dict) -> None:
-        log_time = int(round(message["t_s"] * 1e9))
-        self._sequence += 1
-        self._writer.add_message(self._channel(topic), log_time=log_time,
-                                 data=json.dumps(message).encode(), publish_time=log_time,
-                                 sequence=self._sequence)
+        self._raise_pending()
+        self._jobs.put(("msg", topic, message))
         self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._writer.add_metadata(name, data)
+        self._jobs.put(("meta", name, data))
 
     def flush(self) -> None:
-        self._writer.flush()
+        """Flush once everything handed over so far is written (asynchronously)."""
+        self._raise_pending()
+        self._jobs.put(("flush",))
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            self._jobs.put(None)
+            self._thread.join()
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+            self._raise_pending()
 
 
 def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tuple[str, int, dict]]:

@@ -218,6 +218,9 @@ class PlannerSettings:
                                         "constraints; matching safety.margin_m keeps the plan "
                                         "out of the filter's inflated disc so that it rarely "
                                         "has to intervene", lo=0.0, hi=2.0)
+    buffer_margin_Mb: float = _f(2.0, "the plan keeps the buffer this far below buffer.max_Mb, so "
+                                      "that rates zeroed by the deadband and solver tolerances "
+                                      "never overflow the real buffer", lo=0.0, hi=1e5)
     rate_deadband_Mbps: float = _f(1.0, "a planned rate below this is sent as 0 (the interior-"
                                         "point solution of 'send nothing' is ~1e-5 Mbps, which "
                                         "would count as sending)", lo=0.0, hi=1e4)
@@ -230,6 +233,18 @@ class PlannerSettings:
     warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",
                                    lo=1e-12, hi=1.0, lo_open=True)
+    solver: str = _f("ipopt", "NMPC solver: 'ipopt' (converged interior point, exact Hessian, "
+                              "primal-dual warm start) or 'sqp_rti' (real-time iteration: "
+                              "rti_iterations Gauss-Newton SQP steps with the QP solver HPIPM "
+                              "per step, after a converged Ipopt first step; a failed QP is "
+                              "replaced by a warm Ipopt solve in the same step)",
+                     choices=("ipopt", "sqp_rti"))
+    jit: bool = _f(False, "compile the solver's functions to C (gcc), once per problem, cached "
+                          "by a hash of the code in $MMWAVE_COSIM_CACHE or "
+                          "~/.cache/mmwave-cosim/jit; the first build of a problem takes "
+                          "seconds to a minute at construction, never in a step")
+    rti_iterations: int = _f(1, "Gauss-Newton SQP steps per decision in solver = 'sqp_rti'",
+                             lo=1, hi=20)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
                                         "after reset()): from no warm start the nonconvex "
                                         "problem can need a few hundred iterations",
@@ -249,6 +264,10 @@ class SafetySettings:
     margin_m: float = _f(0.1, "added to r_safe in the continuous-time HOCBF condition, so that "
                                "sampling (dt) and obstacle noise stay outside the true disc",
                          lo=0.0, hi=5.0)
+    horizon_s: float = _f(3.0, "look-ahead T of the predictive condition: a command is safe if "
+                               "one of the backup manoeuvres after it keeps every predicted gap "
+                               ">= margin_m over T (constant-velocity obstacles)",
+                          lo=0.0, hi=30.0, lo_open=True)
     accel_weight: float = _f(1.0, "weight of (a - a_nom)^2 in the QP cost (a = dv/dt, m/s^2)",
                              lo=0.0, hi=1e6, lo_open=True)
     omega_weight: float = _f(1.0, "weight of (omega - omega_nom)^2 in the QP cost (rad/s)",

@@ -14,7 +14,7 @@ Problem solved at step k (paper's symbols; j indexes the prediction, z_0 = z_k)
          u_min <= u_j <= u_max                       (v, omega; R in [0, R_max_HW])
          a_min dt <= u_j - u_{j-1} <= a_max dt,  j = 0..N-1, u_{-1} = u_prev (last command)
          R_j <= R_max_P(E[gamma_j]) + s_P,j,  j = 0..N-1                 (soft)
-         -s_L,j <= L_j <= L_max + s_L,j,  j = 1..N                       (soft)
+         -s_L,j <= L_j <= L_max - m_L + s_L,j,  j = 1..N                 (soft)
          |p_j - c_o,j|^2 >= (r_safe + m_c)^2 - s_c,j,  j = 1..N, all o   (soft)
          x_min <= x_j <= x_max,  y_min <= y_j <= y_max,  j = 1..N        (hard)
          s >= 0
@@ -43,6 +43,8 @@ Methods (Sec. V)
                      buffer constraints (the channel is not even evaluated).
 
 Interpretation decisions (besides MODEL.md's)
+- The plan keeps the buffer m_L = planner.buffer_margin_Mb below L_max: rates under the
+  deadband are sent as 0, which leaves a little more in the real buffer than planned.
 - Reference path: the straight segment start -> goal, time-indexed from the mission start:
   p_j^ref = start + min(v_ref (t_k + j dt), |goal - start|) * unit(goal - start), with
   t_k = obs.t_s. The reference therefore keeps moving when the robot lags (a detour).
@@ -81,7 +83,20 @@ Numerics (NOTES-solvers.md, and measured on scenarios 1 and 2 in closed loop)
   primal-dual warm start from the previous solution shifted by one stage
   (warm_start_init_point, mu_init = planner.warm_start_mu_init), adaptive barrier update,
   'acceptable' exit after 3 iterations below 1e-2. Decision vector and constraint rows are
-  laid out stage by stage, so the shift is a block copy.
+  laid out stage by stage (OCP form: w = [x_0, u_0, ..., x_N], x_j = [z_j, u_{j-1}],
+  u_j = [inputs, slacks], x_0 fixed by equality rows), so the shift is a block copy.
+
+Solver modes (planner.solver; services/planner/solvers.py)
+- 'ipopt' (default): the converged interior-point solve above.
+- 'sqp_rti': real-time iteration. Step 0 (and after reset()) is the converged cold Ipopt
+  solve; every later step is planner.rti_iterations Gauss-Newton SQP steps from the
+  shifted previous solution, each one QP solved by HPIPM (OCP structure detected from
+  the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
+  convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
+  curvature, 1e-6 on the diagonal. A failed QP is replaced by a warm Ipopt solve in the
+  same step (status 'rti_qp_failed:ipopt:...'). Full steps, no line search.
+- planner.jit: the solver's functions as C, compiled once per problem with gcc at
+  construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
   still warm-starts from the returned iterate: it is usually close, and continuing from it
   converges over the next steps where a cold restart would need hundreds of iterations.
@@ -102,6 +117,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
+from services.planner import solvers  # noqa: E402
 from services.settings import Scenario  # noqa: E402
 from services.types import Command, Observation  # noqa: E402
 
@@ -110,6 +126,7 @@ _LN10_OVER_10 = math.log(10.0) / 10.0
 _NZ = 4                 # state z = [x, y, theta, L]
 _NOBS_PARAMS = 6        # per obstacle: x, y, vx, vy, blocking radius, active flag
 _SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is on the segment
+_RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
 
 
 @dataclass(frozen=True)
@@ -146,8 +163,12 @@ class NmpcPlanner:
         self.nu = 3 if self.rate_is_free else 2
         # Slacks per stage block, in this order: power (u_j), buffer (L_{j+1}), collision.
         self.n_slack = int(self.has_comm) + int(self.has_buffer_constraints) + int(self.n_obs > 0)
-        self.n_w_block = self.nu + _NZ + self.n_slack
-        self.n_g_block = (_NZ + self.nu + int(self.has_comm)
+        self.solver_kind = pl.solver
+        self.nxa = _NZ + self.nu                 # augmented state [z_j, u_{j-1}]
+        self.nuc = self.nu + self.n_slack        # stage control [inputs_j, slacks_j]
+        self.n_stage = self.nxa + self.nuc
+        # Rows of one stage: gap (nxa), rate limits, R_max_P, buffer, obstacles.
+        self.n_g_block = (self.nxa + self.nu + int(self.has_comm)
                           + 2 * int(self.has_buffer_constraints) + self.n_obs)
 
         ch, rb, buf = scenario.channel, scenario.robot, scenario.buffer
@@ -183,34 +204,31 @@ class NmpcPlanner:
         """Solve the NMPC at the observed state and return u_0 and the plan."""
         params = self._parameters(obs)
         lbx, ubx = self._variable_bounds(obs)
-        if self._guess is not None:
-            solver = self._solver_warm
+        cold = self._guess is None
+        if not cold:
             x0, lam_x0, lam_g0 = self._guess
         else:
-            solver = self._solver_cold
             x0 = self._cold_guess(obs)
             lam_x0 = np.zeros(self.n_w)
             lam_g0 = np.zeros(self.n_g)
         x0 = np.clip(x0, lbx, ubx)
 
-        t_start = time.perf_counter()
-        result = solver(x0=x0, lam_x0=lam_x0, lam_g0=lam_g0, lbx=lbx, ubx=ubx,
-                        lbg=self._lbg, ubg=self._ubg, p=params)
-        solve_ms = (time.perf_counter() - t_start) * 1000.0
-        stats = solver.stats()
-        success = bool(stats.get("success", False))
-        status = str(stats.get("return_status", "unknown"))
-        iterations = int(stats.get("iter_count", -1))
+        if cold or self.solver_kind == "ipopt":
+            solver = self._solver_cold if cold else self._solver_warm
+            t_start = time.perf_counter()
+            w, lam_x, lam_g, success, status, iterations = self._nlp_solve(
+                solver, x0, lam_x0, lam_g0, lbx, ubx, params)
+            solve_ms = (time.perf_counter() - t_start) * 1000.0
+        else:
+            t_start = time.perf_counter()
+            w, lam_x, lam_g, success, status, iterations = self._rti_solve(
+                x0, lam_x0, lam_g0, lbx, ubx, params)
+            solve_ms = (time.perf_counter() - t_start) * 1000.0
 
-        w = np.asarray(result["x"]).ravel()
-        lam_x = np.asarray(result["lam_x"]).ravel()
-        lam_g = np.asarray(result["lam_g"]).ravel()
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
                       and np.all(np.isfinite(lam_g)))
         success = success and finite
-        blocks = w.reshape(self.N, self.n_w_block)
-        inputs = blocks[:, :self.nu]
-        states = blocks[:, self.nu:self.nu + _NZ]
+        inputs, states = self._trajectory(w)
         z0 = self._initial_state(obs)
         xy = np.vstack([z0[None, :2], states[:, :2]])
         buffer_Mb = np.concatenate([[z0[3]], states[:, 3]])
@@ -234,14 +252,14 @@ class NmpcPlanner:
             # Also after hitting the iteration limit: the iterate is usually close, and
             # continuing from it converges over the next steps; a cold restart would
             # need hundreds of iterations.
-            self._guess = (self._shift_primal(w), self._shift_blocks(lam_x, self.n_w_block),
-                           self._shift_blocks(lam_g, self.n_g_block))
+            self._guess = (self._shift_primal(w), self._shift_lam_x(lam_x),
+                           self._shift_lam_g(lam_g))
         elif self._guess is not None:
             # Other failures (restoration failed, NaN): the iterate may be anywhere; keep
             # shifting the previous start instead.
             x_prev, lx_prev, lg_prev = self._guess
-            self._guess = (self._shift_primal(x_prev), self._shift_blocks(lx_prev, self.n_w_block),
-                           self._shift_blocks(lg_prev, self.n_g_block))
+            self._guess = (self._shift_primal(x_prev), self._shift_lam_x(lx_prev),
+                           self._shift_lam_g(lg_prev))
 
         command = self._clipped_command(u0, obs)
         return PlannerOutput(
@@ -254,6 +272,44 @@ class NmpcPlanner:
             status=status,
             success=success,
         )
+
+    # ------------------------------------------------------------------ solver calls
+    def _nlp_solve(self, solver, x0, lam_x0, lam_g0, lbx, ubx, params):
+        result = solver(x0=x0, lam_x0=lam_x0, lam_g0=lam_g0, lbx=lbx, ubx=ubx,
+                        lbg=self._lbg, ubg=self._ubg, p=params)
+        stats = solver.stats()
+        success = bool(stats.get("success", False))
+        status = str(stats.get("return_status", "unknown"))
+        iterations = int(stats.get("iter_count", -1))
+        return (np.asarray(result["x"]).ravel(), np.asarray(result["lam_x"]).ravel(),
+                np.asarray(result["lam_g"]).ravel(), success, status, iterations)
+
+    def _rti_solve(self, x0, lam_x0, lam_g0, lbx, ubx, params):
+        """planner.rti_iterations Gauss-Newton SQP steps (HPIPM) from the shifted guess.
+
+        A failed QP (or non-finite step) falls back to a warm-started Ipopt solve from the
+        same guess within the same step, so the plan stays a converged one.
+        """
+        w, lam_x, lam_g = x0, lam_x0, lam_g0
+        qp_iterations = 0
+        for _ in range(self.scenario.planner.rti_iterations):
+            w_new, lam_x, lam_g, ok, status, its = self._rti.solve(
+                w, params, lbx, ubx, self._lbg, self._ubg, lam_x, lam_g)
+            qp_iterations += max(its, 0)
+            if not ok or not np.all(np.isfinite(w_new)):
+                w, lam_x, lam_g, success, status, iterations = self._nlp_solve(
+                    self._solver_warm, x0, lam_x0, lam_g0, lbx, ubx, params)
+                return (w, lam_x, lam_g, success, f"rti_qp_failed:ipopt:{status}",
+                        qp_iterations + iterations)
+            w = np.clip(w_new, lbx, ubx)
+        return w, lam_x, lam_g, True, "rti", qp_iterations
+
+    def _trajectory(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs u_0..u_{N-1} (N x nu) and states z_1..z_N (N x 4) of a decision vector."""
+        blocks = w[:self.N * self.n_stage].reshape(self.N, self.n_stage)
+        inputs = blocks[:, self.nxa:self.nxa + self.nu]
+        states = np.vstack([blocks[1:, :_NZ], w[None, self.N * self.n_stage:][:, :_NZ]])
+        return inputs, states
 
     # ------------------------------------------------------------------ reference
     def reference_positions(self, t_s: float) -> np.ndarray:
@@ -310,16 +366,20 @@ class NmpcPlanner:
     def _build_nlp(self) -> None:
         sc, pl = self.scenario, self.scenario.planner
         N, nu, dt, n_obs = self.N, self.nu, self.dt, self.n_obs
-        self.n_w = N * self.n_w_block
-        self.n_g = N * self.n_g_block
+        nxa, nuc = self.nxa, self.nuc
+        self.n_w = N * self.n_stage + nxa
         n_p = _NZ + 3 + 2 * (N + 1) + 2 + _NOBS_PARAMS * n_obs
         w = ca.SX.sym("w", self.n_w)
         p = ca.SX.sym("p", n_p)
 
-        # Decision vector w: N stage blocks [u_j, z_{j+1}, slacks_j] (z_0 is a parameter).
-        # Constraint rows g: N stage blocks [dynamics (4), rate limits (nu), R_max_P (0/1),
-        # buffer (0/2), obstacles (n_obs)]. Stage-wise blocks make the warm-start shift a
-        # block copy, for the primal and for both duals.
+        # Stage-structured layout (what fatrop's and HPIPM's structure detection read):
+        # decision vector w = [x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N] with the state
+        # x_j = [z_j, u_{j-1}] (the previous input rides along, so that the rate limits and
+        # l_a are stage-wise) and the control u_j = [inputs_j, slacks_j]; x_0 is a variable
+        # fixed by an equality row. Constraint rows: per stage [gap_j (nxa), con_j], with the
+        # rows x_0 = (z_k, u_prev) appended to con_0; gap_j = F(x_j, u_j) - x_{j+1}. The
+        # buffer and obstacle rows on z_{j+1} are written through f(z_j, u_j), so every
+        # row of stage j depends on (x_j, u_j) only.
         # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.
         z_init = p[0:_NZ]
         u_prev = p[_NZ:_NZ + 3]
@@ -330,8 +390,11 @@ class NmpcPlanner:
         off += 2
         obstacles = [p[off + _NOBS_PARAMS * o: off + _NOBS_PARAMS * (o + 1)] for o in range(n_obs)]
 
-        def block(j):
-            return w[j * self.n_w_block:(j + 1) * self.n_w_block]
+        def state(j):
+            return w[j * self.n_stage: j * self.n_stage + nxa]
+
+        def control(j):
+            return w[j * self.n_stage + nxa:(j + 1) * self.n_stage]
 
         def full_input(u):  # R is a constant psi for the fixed-rate methods
             return u if self.rate_is_free else ca.vertcat(u, self.psi_Gbps)
@@ -346,7 +409,11 @@ class NmpcPlanner:
         Q, QN = np.array(pl.reference_weights), np.array(pl.reference_terminal_weights)
         Qg, QgN = np.array(pl.goal_weights), np.array(pl.goal_terminal_weights)
         r_safe2 = (sc.safety.r_safe_m + pl.collision_margin_m) ** 2
-        psi_Mbps, L_max = sc.buffer.psi_Mbps, sc.buffer.max_Mb
+        psi_Mbps = sc.buffer.psi_Mbps
+        # Plan below the capacity: a rate zeroed by the deadband leaves up to
+        # rate_deadband_Mbps * dt more in the buffer than planned, every step.
+        L_max = max(sc.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
+        c_pow, bandwidth_GHz = self._power_constants()
 
         def position_cost(pos, j, q_ref, q_goal):
             e_ref = pos - ref[:, j]
@@ -354,72 +421,87 @@ class NmpcPlanner:
             return (q_ref[0] * e_ref[0] ** 2 + q_ref[1] * e_ref[1] ** 2
                     + q_goal[0] * e_goal[0] ** 2 + q_goal[1] * e_goal[1] ** 2)
 
-        cost = 0
+        quad_cost = 0          # the convex quadratic part (Gauss-Newton Hessian exact)
+        other_cost = 0         # power and slack terms
+        gn_residuals = []      # r_j with delta P_T,j ~ delta c exp(r_j) (for the GN Hessian)
+        gn_weights = []
         rows = []
-        z = z_init
-        u_before = u_prev[:nu]
         for j in range(N):
-            b = block(j)
-            u = b[0:nu]
-            z_next = b[nu:nu + _NZ]
-            slacks = b[nu + _NZ:]
+            x, uc = state(j), control(j)
+            z, u_before = x[0:_NZ], x[_NZ:]
+            u = uc[0:nu]
+            slacks = uc[nu:]
             v, omega = u[0], u[1]
             rate = full_input(u)[2]
             pos = z[0:2]
 
             # Stage cost l_u + l_z + l_g (+ delta P_T) at j, l_a between u_{j-1} and u_j.
-            cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
+            quad_cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
             if j >= 1:
-                du = u - u_before
-                cost += ca.sum1(Wa * du ** 2)
+                quad_cost += ca.sum1(Wa * (u - u_before) ** 2)
 
-            # Dynamics f(z_j, u_j).
+            # Dynamics f(z_j, u_j), and the gap row of the augmented state.
             f = ca.vertcat(z[0] + v * ca.cos(z[2]) * dt,
                            z[1] + v * ca.sin(z[2]) * dt,
                            z[2] + omega * dt,
                            z[3] + (psi_Mbps - 1000.0 * rate) * dt)
-            rows.append(z_next - f)
+            rows.append(ca.vertcat(f, u) - state(j + 1))
             rows.append(u - u_before)  # rate limit (bounds in lbg/ubg)
 
             k = 0
             if self.has_comm:
                 centres, params = obstacles_at(j)
                 cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
-                cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                other_cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                gn_residuals.append(_LN2 * rate / bandwidth_GHz - _LN10_OVER_10 * cnr_dB)
+                gn_weights.append(pl.power_weight * c_pow)
                 s_pow = slacks[k]; k += 1
                 rows.append(rate - self._rate_max_power_Gbps(cnr_dB) - s_pow)   # <= 0
-                cost += pl.power_slack_weight * s_pow
+                other_cost += pl.power_slack_weight * s_pow
             if self.has_buffer_constraints:
                 s_buf = slacks[k]; k += 1
-                rows.append(z_next[3] + s_buf)          # >= 0
-                rows.append(z_next[3] - s_buf)          # <= L_max
-                cost += pl.slack_weight * s_buf
+                rows.append(f[3] + s_buf)          # >= 0
+                rows.append(f[3] - s_buf)          # <= L_max
+                other_cost += pl.slack_weight * s_buf
             if n_obs > 0:
                 s_col = slacks[k]; k += 1
                 centres, _ = obstacles_at(j + 1)
                 for (cx, cy), ob in zip(centres, obstacles):
                     # active = 0 (padding) turns the row into s_col >= 0.
-                    d2 = (z_next[0] - cx) ** 2 + (z_next[1] - cy) ** 2
+                    d2 = (f[0] - cx) ** 2 + (f[1] - cy) ** 2
                     rows.append(ob[5] * (d2 - r_safe2) + s_col)   # >= 0
-                cost += pl.collision_slack_weight * s_col
-            z = z_next
-            u_before = u
-        cost += position_cost(z[0:2], N, QN, QgN)
+                other_cost += pl.collision_slack_weight * s_col
+            if j == 0:
+                rows.append(x - ca.vertcat(z_init, u_prev[:nu]))   # x_0 fixed
+        quad_cost += position_cost(state(N)[0:2], N, QN, QgN)
+        cost = quad_cost + other_cost
 
         g = ca.vertcat(*rows)
-        assert g.shape[0] == self.n_g
+        self.n_g = g.shape[0]
+        n_con = self.n_g_block - nxa
+        assert self.n_g == N * self.n_g_block + nxa
 
-        # Constant row bounds, one stage block repeated.
+        # Row bounds: one stage block [gap, con] repeated, x_0's rows after stage 0's.
         inf = np.inf
-        lbg_block = [0.0] * _NZ + list(-self.input_step[:nu])
-        ubg_block = [0.0] * _NZ + list(self.input_step[:nu])
+        lbg_block = [0.0] * nxa + list(-self.input_step[:nu])
+        ubg_block = [0.0] * nxa + list(self.input_step[:nu])
         if self.has_comm:
             lbg_block += [-inf]; ubg_block += [0.0]
         if self.has_buffer_constraints:
             lbg_block += [0.0, -inf]; ubg_block += [inf, L_max]
         lbg_block += [0.0] * n_obs; ubg_block += [inf] * n_obs
-        self._lbg = np.tile(lbg_block, N)
-        self._ubg = np.tile(ubg_block, N)
+        lbg = np.tile(lbg_block, N)
+        ubg = np.tile(ubg_block, N)
+        at = self.n_g_block
+        self._lbg = np.concatenate([lbg[:at], np.zeros(nxa), lbg[at:]])
+        self._ubg = np.concatenate([ubg[:at], np.zeros(nxa), ubg[at:]])
+        self._equality_rows = [bool(lo == hi) for lo, hi in zip(self._lbg, self._ubg)]
+        # Row indices: stage j's [gap, con] block, and x_0's rows.
+        stage_rows = np.arange(N * self.n_g_block).reshape(N, self.n_g_block)
+        stage_rows[1:] += nxa
+        self._g_stage_rows = stage_rows
+        self._g_x0_rows = np.arange(at, at + nxa)
+        del n_con
 
         nlp = {"x": w, "p": p, "f": cost, "g": g}
         # E[gamma] in dB at a point for the obstacles of p at j = 0 (diagnostics, tests).
@@ -427,7 +509,9 @@ class NmpcPlanner:
         centres, params_o = obstacles_at(0)
         self._cnr_fun = ca.Function("expected_cnr_dB", [px, py, p],
                                     [self._expected_cnr_dB(px, py, centres, params_o)])
-        base = {
+
+        jit = pl.jit
+        ipopt_base = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
             "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
             "ipopt.hessian_approximation": "exact", "ipopt.linear_solver": "mumps",
@@ -445,8 +529,8 @@ class NmpcPlanner:
             "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3,
             "error_on_fail": False,
         }
-        warm = dict(base)
-        warm.update({
+        ipopt_warm = dict(ipopt_base)
+        ipopt_warm.update({
             "ipopt.max_iter": pl.max_iterations,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": pl.warm_start_mu_init,
@@ -455,8 +539,38 @@ class NmpcPlanner:
             "ipopt.warm_start_slack_bound_frac": 1e-6,
             "ipopt.warm_start_mult_bound_push": 1e-6,
         })
-        self._solver_cold = ca.nlpsol("nmpc_cold", "ipopt", nlp, base)
-        self._solver_warm = ca.nlpsol("nmpc_warm", "ipopt", nlp, warm)
+        if jit:
+            # The oracle's derivative functions (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g,
+            # nlp_hess_l) as C, compiled once per problem (cached by the hash of the code).
+            probe = ca.nlpsol("nmpc_probe", "ipopt", nlp, ipopt_base)
+            source = probe.generate_dependencies("nmpc_nlp.c", {"with_header": False})
+            nlp_src = open(source).read() if os.path.exists(source) else None
+            if os.path.exists(source):
+                os.remove(source)
+            nlp_input = solvers.compiled_library_from_source("nmpc_nlp", nlp_src)
+        else:
+            nlp_input = nlp
+        self._solver_cold = ca.nlpsol("nmpc_cold", "ipopt", nlp_input, ipopt_base)
+        self._solver_warm = ca.nlpsol("nmpc_warm", "ipopt", nlp_input, ipopt_warm)
+        if self.solver_kind == "sqp_rti":
+            # Gauss-Newton Hessian: the quadratic cost exactly, delta P_T through its convex
+            # outer exp(r_j) (r_j = R_j ln2 / B - gamma_dB,j ln10/10: J' e^r J >= 0), no
+            # constraint curvature; plus a small diagonal so HPIPM's Riccati stays regular.
+            H = ca.hessian(quad_cost, w)[0]
+            if gn_residuals:
+                r = ca.vertcat(*gn_residuals)
+                Jr = ca.jacobian(r, w)
+                wts = ca.DM(gn_weights) * ca.exp(r)
+                H = H + ca.mtimes(Jr.T, ca.mtimes(ca.diag(wts), Jr))
+            H = H + _RTI_REGULARISATION * ca.SX.eye(self.n_w)
+            qp_data = ca.Function("nmpc_rti_data", [w, p],
+                                  [H, ca.gradient(cost, w), g, ca.jacobian(g, w)])
+            if jit:
+                lib = solvers.compiled_library("nmpc_rti", [qp_data])
+                qp_data = ca.external("nmpc_rti_data", lib)
+            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50,
+                                                  "warm_start": False}, inf=1e4)
+
 
     # ------------------------------------------------------------------ numeric inputs
     def _initial_state(self, obs: Observation) -> np.ndarray:
@@ -497,9 +611,15 @@ class NmpcPlanner:
             widen = outside + v_prev * self.dt + v_prev ** 2 / (2 * self.scenario.robot.accel_max_mps2)
             x_min, x_max, y_min, y_max = x_min - widen, x_max + widen, y_min - widen, y_max + widen
         inf = np.inf
-        lo = list(self.input_lo[:self.nu]) + [x_min, y_min, -inf, -inf] + [0.0] * self.n_slack
-        hi = list(self.input_hi[:self.nu]) + [x_max, y_max, inf, inf] + [inf] * self.n_slack
-        return np.tile(lo, self.N), np.tile(hi, self.N)
+        x_free = [-inf] * self.nxa
+        x_lo = [x_min, y_min, -inf, -inf] + [-inf] * self.nu
+        x_hi = [x_max, y_max, inf, inf] + [inf] * self.nu
+        u_lo = list(self.input_lo[:self.nu]) + [0.0] * self.n_slack
+        u_hi = list(self.input_hi[:self.nu]) + [inf] * self.n_slack
+        # x_0 is fixed by its equality rows; x_1..x_N are in the workspace.
+        lo = np.concatenate([x_free, u_lo, np.tile(x_lo + u_lo, self.N - 1), x_lo])
+        hi = np.concatenate([[inf] * self.nxa, u_hi, np.tile(x_hi + u_hi, self.N - 1), x_hi])
+        return lo, hi
 
     def _rollout(self, z0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States z_1..z_N for an input sequence (numpy twin of f)."""
@@ -539,22 +659,46 @@ class NmpcPlanner:
             u = np.clip(u, self.input_lo, self.input_hi)
             inputs[j] = u[:self.nu]
             z = self._rollout(z, inputs[j:j + 1])[0]
-        states = self._rollout(self._initial_state(obs), inputs)
-        blocks = np.hstack([inputs, states, np.zeros((self.N, self.n_slack))])
-        return blocks.ravel()
+        z0 = self._initial_state(obs)
+        return self._stack(z0, self._previous_input(obs)[:self.nu], inputs,
+                           self._rollout(z0, inputs))
 
-    def _shift_blocks(self, v: np.ndarray, size: int) -> np.ndarray:
-        blocks = v.reshape(self.N, size)
-        return np.vstack([blocks[1:], blocks[-1:]]).ravel()
+    def _stack(self, z0, u_prev0, inputs, states) -> np.ndarray:
+        """Decision vector of inputs u_0..u_{N-1}, states z_1..z_N (slacks 0) from z0."""
+        u_prev = np.vstack([u_prev0[None, :], inputs[:-1]])
+        zs = np.vstack([z0[None, :], states[:-1]])
+        blocks = np.hstack([zs, u_prev, inputs, np.zeros((self.N, self.n_slack))])
+        last = np.concatenate([states[-1], inputs[-1]])
+        return np.concatenate([blocks.ravel(), last])
 
     def _shift_primal(self, w: np.ndarray) -> np.ndarray:
         """Drop stage 0, repeat the last input and extend the state by one step of f."""
-        blocks = w.reshape(self.N, self.n_w_block).copy()
+        n = self.N * self.n_stage
+        blocks = w[:n].reshape(self.N, self.n_stage)
+        x_last = w[n:]
         shifted = np.vstack([blocks[1:], blocks[-1:]])
-        last_u = blocks[-1, :self.nu].copy()
-        last_z = blocks[-1, self.nu:self.nu + _NZ]
-        shifted[-1, self.nu:self.nu + _NZ] = self._rollout(last_z, last_u[None, :])[0]
-        return shifted.ravel()
+        shifted[-1, :self.nxa] = x_last
+        u_last = blocks[-1, self.nxa:self.nxa + self.nu]
+        z_new = self._rollout(x_last[:_NZ], u_last[None, :])[0]
+        return np.concatenate([shifted.ravel(), z_new, u_last])
+
+    def _shift_lam_x(self, lam: np.ndarray) -> np.ndarray:
+        n = self.N * self.n_stage
+        blocks = lam[:n].reshape(self.N, self.n_stage)
+        shifted = np.vstack([blocks[1:], blocks[-1:]])
+        shifted[-1, :self.nxa] = lam[n:]
+        shifted[0, :self.nxa] = 0.0        # x_0 has no bounds
+        return np.concatenate([shifted.ravel(), lam[n:]])
+
+    def _shift_lam_g(self, lam: np.ndarray) -> np.ndarray:
+        """Stage blocks shifted; x_0's rows take minus the old gap_0 multipliers (the
+        co-state of z_1, which becomes z_0)."""
+        out = np.empty_like(lam)
+        rows = self._g_stage_rows
+        out[rows[:-1].ravel()] = lam[rows[1:].ravel()]
+        out[rows[-1]] = lam[rows[-1]]
+        out[self._g_x0_rows] = -lam[rows[0, :self.nxa]]
+        return out
 
     def _braking_input(self, obs: Observation) -> np.ndarray:
         """Decelerate and stop turning as fast as allowed; keep the previous rate."""

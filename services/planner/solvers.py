@@ -1,0 +1,106 @@
+"""Solver back-ends of the NMPC planner (services/planner/nmpc.py).
+
+- ``compiled_library``: C code of CasADi functions compiled once into a shared library and
+  cached by a hash of the generated source (the source is a function of the whole problem:
+  horizon, weights, obstacles, limits), so a second planner of the same problem, in this
+  process or a later one, loads the library without calling the compiler. Built at
+  construction only, never inside a timed step.
+- ``RtiStep``: one Gauss-Newton SQP step of the stage-structured NLP with the OCP-structured
+  QP solver HPIPM (real-time iteration).
+
+The cache directory is ``$MMWAVE_COSIM_CACHE`` if set, else ``~/.cache/mmwave-cosim/jit``
+(outside the repository).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+CACHE_ENV = "MMWAVE_COSIM_CACHE"
+# Compiler flags: -O1 compiles the large flat SX code several times faster than -O2/-O3
+# and runs about as fast (the code is straight-line arithmetic).
+CFLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    root = os.environ.get(CACHE_ENV)
+    path = Path(root) if root else Path.home() / ".cache" / "mmwave-cosim" / "jit"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+# How many libraries this process compiled (the tests check that a cache hit compiles none).
+compile_count = 0
+
+
+def compiled_library(prefix: str, functions: list[ca.Function]) -> str:
+    """Path of a shared library exporting ``functions`` (compiled now unless cached)."""
+    cg = ca.CodeGenerator(f"{prefix}.c", {"with_header": False, "verbose": False})
+    for f in functions:
+        cg.add(f)
+    return compiled_library_from_source(prefix, cg.dump())
+
+
+def compiled_library_from_source(prefix: str, source: str) -> str:
+    """Path of the shared library of C ``source`` (compiled now unless cached)."""
+    global compile_count
+    digest = hashlib.sha256((" ".join(CFLAGS) + "\n" + source).encode()).hexdigest()[:20]
+    directory = cache_dir()
+    lib = directory / f"{prefix}_{digest}.so"
+    if lib.exists():
+        return str(lib)
+    print(f"[planner] compiling {prefix} ({len(source) // 1024} kB of C) into {lib} "
+          "(once per problem; cached)", file=sys.stderr, flush=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        c_file = Path(tmp) / f"{prefix}.c"
+        c_file.write_text(source)
+        tmp_lib = Path(tmp) / lib.name
+        subprocess.run(["gcc", *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"], check=True)
+        os.replace(tmp_lib, lib)          # atomic: a concurrent build never sees half a file
+    compile_count += 1
+    return str(lib)
+
+
+class RtiStep:
+    """One Gauss-Newton SQP step: min_dw 1/2 dw' H dw + grad' dw s.t. linearised rows.
+
+    ``qp_data(w, p) -> (H, grad, g, J)`` is given by the planner (H the Gauss-Newton
+    Hessian, PSD and stage-wise block diagonal; J the constraint Jacobian in the
+    [x0 u0 x1 u1 ... xN] / [gap_k, con_k] layout that HPIPM's structure detection reads).
+    """
+
+    def __init__(self, qp_data: ca.Function, hpipm_opts: dict, inf: float):
+        self.qp_data = qp_data
+        h_sp = qp_data.sparsity_out(0)
+        a_sp = qp_data.sparsity_out(3)
+        self.inf = inf
+        opts = {"hpipm": hpipm_opts, "inf": inf, "error_on_fail": False, "print_problem": False,
+                "print_time": False, "verbose": False}
+        self.qp = ca.conic("nmpc_rti_qp", "hpipm", {"h": h_sp, "a": a_sp}, opts)
+        self.n = h_sp.size1()
+
+    def solve(self, w, p, lbx, ubx, lbg, ubg, lam_x0, lam_a0):
+        """The step from w: returns (w + dw, lam_x, lam_g, success, status, qp_iterations)."""
+        H, grad, g, J = self.qp_data(w, p)
+        g = np.asarray(g).ravel()
+        lim = self.inf
+        result = self.qp(h=H, g=grad, a=J,
+                         lbx=np.maximum(lbx - w, -lim), ubx=np.minimum(ubx - w, lim),
+                         lba=np.maximum(lbg - g, -lim), uba=np.minimum(ubg - g, lim),
+                         x0=np.zeros(self.n), lam_x0=lam_x0, lam_a0=lam_a0)
+        stats = self.qp.stats()
+        dw = np.asarray(result["x"]).ravel()
+        lam_x = np.asarray(result["lam_x"]).ravel()
+        lam_g = np.asarray(result["lam_a"]).ravel()
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(dw)))
+        status = str(stats.get("return_status", "unknown"))
+        iterations = int(stats.get("iter_count", -1))
+        return w + dw, lam_x, lam_g, success, status, iterations
