@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from services.safety.cbf import CbfFilter, SafetyOutput
+from services.safety.cbf import GRID_POINTS, CbfFilter, SafetyOutput
 from services.settings import Scenario
 from services.types import Command, Observation, Obstacle, Pose
 
@@ -133,16 +133,19 @@ def test_moving_obstacle_encounter_keeps_h_nonnegative(obstacle):
 
 def test_obstacle_velocity_enters_the_barrier_derivatives():
     """Same geometry, static vs approaching obstacle: only the approaching one is a threat
-    at 4 m, so only it makes the filter act (dh/dt and d2h/dt2 include v^o)."""
+    at 2 m ahead (gap 1.55 m to the inflated disc), so only it makes the filter act (the
+    prediction (3) and the derivatives of (1) include v^o)."""
     pose, last = Pose(1.0, 5.0, 0.0), Command(1.0, 0.0, RATE_MBPS)
     nominal = Command(1.0, 0.0, RATE_MBPS)
     outputs = {}
     for vx in (0.0, -1.0):
-        scenario = make_scenario([((5.0, 5.0), (vx, 0.0))])
-        obs = Observation(0, 0.0, pose, 400.0, last, (Obstacle(0, 5.0, 5.0, vx, 0.0, 0.25),))
+        scenario = make_scenario([((3.0, 5.0), (vx, 0.0))])
+        obs = Observation(0, 0.0, pose, 400.0, last, (Obstacle(0, 3.0, 5.0, vx, 0.0, 0.25),))
         outputs[vx] = CbfFilter(scenario).make_step(obs, nominal)
-    assert not outputs[0.0].intervened
-    assert outputs[-1.0].intervened and outputs[-1.0].command.v_mps < 1.0
+    assert not outputs[0.0].intervened and outputs[0.0].status == "nominal_safe"
+    moving = outputs[-1.0]
+    assert moving.intervened
+    assert moving.command.v_mps < 1.0 or moving.command.omega_radps != 0.0   # brakes or swerves
 
 
 def test_hocbf_rows_match_finite_differences_of_the_continuous_model():
@@ -300,10 +303,19 @@ def test_infeasible_case_brakes_within_limits(case):
     assert out.intervened
     assert_admissible(scenario, out.command, previous)
     assert out.command.rate_Mbps == RATE_MBPS
-    if case != "at_centre":
+    dv_max = scenario.robot.accel_max_mps2 * scenario.dt_s
+    if case == "inside_heading_in":
         # full brake: the fastest admissible deceleration
-        dv_max = scenario.robot.accel_max_mps2 * scenario.dt_s
         assert out.command.v_mps == pytest.approx(previous.v_mps - dv_max, abs=1e-6)
+    # ranking (4): the chosen command's predicted worst gap over the horizon is at least
+    # that of a full brake and that of the (clipped) nominal
+    filt = CbfFilter(scenario)
+    alternatives = np.array([[previous.v_mps - dv_max, previous.omega_radps],
+                             [min(nominal.v_mps, previous.v_mps + dv_max), 0.0],
+                             [out.command.v_mps, out.command.omega_radps]])
+    values, _ = filt.rollout(obs, alternatives[:, 0], alternatives[:, 1])
+    worst = values.min(axis=2).max(axis=1)
+    assert worst[2] >= worst[:2].max() - 1e-3
     assert math.isfinite(out.min_barrier) and out.min_barrier < 0.1
 
 
@@ -318,7 +330,8 @@ def test_infeasible_fallback_keeps_reversing_from_a_chasing_obstacle():
     nominal = nominal_command(obs.pose, previous, scenario)
     out = CbfFilter(scenario).make_step(obs, nominal)
     assert not out.feasible and out.intervened
-    assert out.command.v_mps == pytest.approx(scenario.robot.v_min_mps, abs=1e-6)
+    # within one cell of the candidate grid (0.2 m/s / (GRID_POINTS - 1)) of v_min
+    assert out.command.v_mps <= scenario.robot.v_min_mps + 0.2 / (GRID_POINTS - 1) + 1e-9
     assert_admissible(scenario, out.command, previous)
 
 

@@ -24,73 +24,83 @@ d = p - p^o, e = [cos(theta), sin(theta)], e_perp = [-sin(theta), cos(theta)]:
 which is affine in u = [a, omega]. Here v is the speed state, the command applied in the
 previous step (v_prev), and the command sent is v = v_prev + a dt. Steering enters through
 2 v (d . e_perp) omega, so the filter can turn around an obstacle instead of only braking.
+With the obstacle advanced by v^o dt, w = d - v^o dt and v = v_prev + a dt, the one-step
+discrete guard (linear in a, an inner approximation of the exact sampled condition) is
 
-QP, one per step, in u = [a, omega] (the nominal is converted the same way,
-a_nom = (v_nom - v_prev)/dt):
+    |w|^2 + 2 v dt (w . e) - r_safe^2  >=  min(0, h_k).                                (2)
 
-    min_u  w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2
-    s.t.   (1) for every obstacle                                         (HOCBF)
-           (2) for every obstacle                                         (one-step guard)
-           v_min <= v_prev + a dt <= v_max,  |a| <= a_max
-           |omega| <= omega_max,             |omega - omega_prev| <= alpha_max dt
+Predictive condition (decision; this is what decides). (1)-(2) look one instant ahead: at
+alpha = (1, 2) /s they braked for an obstacle 2 m away (43-58 interventions per closed-loop
+run), yet with the robot nearly at rest (v ~ 0: the omega term of (1) vanishes) two
+obstacles converging on it made them infeasible for ~20 steps and the robot was caught
+(Scenario 2, communication baseline). The filter therefore asks whether a collision is
+actually possible within a short horizon T = horizon_s (H = T/dt steps), on the exact
+sampled dynamics of the world (p_{k+1} = p_k + v_k dt e(theta_k), theta_{k+1} = theta_k +
+omega_k dt) with constant-velocity obstacles p^o_{k+j} = p^o_k + j dt v^o. A first command
+u_0 = (v_0, omega_0) is safe if, after it, one of the backup manoeuvres b in B keeps every
+predicted gap to the inflated disc r = r_safe + margin_m non-negative:
 
-with w_a = w_omega = 1 by default, i.e. the paper's ||u - u_nom||^2 in this model's u
-(measured in a rather than v, a change of v costs 1/dt^2 more, so the filter steers where
-steering helps instead of braking at once).
+    g_o(j) = |p_{k+j} - p^o_{k+j}| - r - tau_o (1 - kappa dt)^j,   tau_o = min(0, g_o(0)),
+    J(u_0) = max_{b in B} min_{j = 1..H} min_o g_o(j)  >=  0,                        (3)
 
-Discrete time (decision). The world holds the command for dt and integrates
-p_{k+1} = p_k + v_k dt e(theta_k), which (1), a continuous-time condition imposed only at
-the samples, does not match exactly (per step about a dt^2/2 + v omega dt^2/2, ~1 cm). Two
-measures make h >= 0 hold at the samples:
+B = {v -> v_target, omega -> omega_target at the acceleration limits}, v_target in
+{v_min, 0, v_max/3, v_max}, omega_target in {-omega_max, 0, omega_max} (brake, reverse,
+spin, turn-and-go escape arcs both ways), plus "hold u_0"; 13 manoeuvres, so escape
+directions (turning away, reversing, driving on) are all considered. tau_o only matters
+inside the inflated ring (obstacle noise pushed the robot there): the allowed depth must then
+shrink at kappa = RECOVERY_RATE (1 /s) from the first step, so the robot backs off instead of
+letting a random-walking obstacle creep into it.
 
-  * (1) uses an inflated radius r = r_safe + margin_m, so the continuous-time condition
-    keeps the robot margin_m outside the true disc and the sampling error stays inside
-    that ring;
-  * (2) is a discrete-time CBF on the exact sampled dynamics: with the obstacle advanced
-    by v^o dt, w = d - v^o dt and v = v_prev + a dt,
+Step (one per control period):
 
-        h_{k+1} = |w + v dt e|^2 - r_safe^2 = |w|^2 + 2 v dt (w . e) + v^2 dt^2 - r_safe^2
-                >= |w|^2 + 2 v dt (w . e) - r_safe^2    >=  min(0, h_k),              (2)
+  * nominal admissible and J(u_nom) >= 0: returned bit-exact, status "nominal_safe", no
+    optimisation (qp_ms = 0). The filter binds only when the nominal would leave no way out
+    within T.
+  * otherwise candidates u_0 in the admissible box: the clipped nominal, the HOCBF-QP's answer
 
-    The middle expression drops v^2 dt^2 >= 0, so (2) is linear in a and an inner
-    (conservative) approximation of the exact condition: whenever the QP is feasible and
-    the obstacle follows its constant-velocity prediction, h_{k+1} >= 0 with the true
-    r_safe (or, already inside the disc, the robot does not go deeper). (1) gives the
-    anticipation (braking distance, steering) that keeps (2) feasible.
+        min_u  w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2   s.t. (1), (2), u admissible
 
-Infeasible QP (decision). When no admissible input satisfies all conditions (the robot
-is too close and too fast, boxed in, or already deep inside a disc), the filter returns
-the least-violating admissible input: a second QP over the same input box,
+    (if it is feasible), the first step of every backup from the previous command (this keeps
+    the previous step's safe plan available), and a GRID_POINTS^2 grid over the box. Among
+    the safe ones (3) the one with the least cost w_a (a - a_nom)^2 + w_omega (omega -
+    omega_nom)^2 (a = (v - v_prev)/dt), then the closest safe point on the segment from the
+    clipped nominal to it (SEGMENT_POINTS points). Status "filtered".
+  * no safe candidate (infeasible, feasible = False, status "infeasible"): the candidate
+    ranked lexicographically by                                                      (4)
+      1. the largest J(u_0) of (3), rounded to 1 mm (least predicted penetration over
+         the horizon: the maximin of the barrier over the next H steps, input limits kept),
+      2. the latest first violation max_b min{j : min_o g_o(j) < 0} (time to collision),
+      3. the cost.
+    Ranking by the first violation instead (brake to postpone contact by a step) was
+    tried: at psi = 1000 Mbps in Scenario 2 it braked the robot into a closing gap between
+    three people that the planner was escaping (30 collision steps in seed 3, 0 with J).
+    Typical outcomes: swerving at speed from a fast head-on obstacle, reversing from one
+    that chases the robot, braking when inside a disc and heading in.
+  * already inside a true disc (h < 0) with a safe (recovering) candidate: that candidate,
+    feasible = False, status "recovering".
 
-    min_u  w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2 + rho sum_i sigma_i
-    s.t.   (G_i u + c_i) / |G_i| + sigma_i >= 0,  sigma_i >= 0,  u admissible,
+Every command lies in the input box v_min <= v <= v_max, |v - v_prev| <= a_max dt,
+|omega| <= omega_max, |omega - omega_prev| <= alpha_max dt. Non-finite inputs (NaN pose,
+obstacle or command) skip everything: v and omega toward 0 within the limits, status
+"invalid_input". The filter never raises on the values it is given.
 
-where G_i u + c_i >= 0 is row i of (1)-(2) scaled to unit gradient, so sigma_i is a
-distance in input space, and rho = RELAXATION_WEIGHT is large enough for the L1 penalty to
-be exact (least total violation first, closeness to the nominal second). In the typical
-infeasible case (closing in too fast) this is a full brake, a = -accel_max, with the
-steering that helps most; unlike a fixed "brake to 0" it keeps reversing away from an
-obstacle that is chasing the robot. feasible is False; status is the hard QP's status.
-Only if that QP fails as well, the command is: v toward 0 within the acceleration limit,
-omega held (as close to the previous one as the limits allow). Non-finite inputs (NaN
-pose, obstacle or command) skip the QP: v and omega toward 0 within the limits,
-status "invalid_input". The filter never raises on the values it is given.
+One-step guarantee: for any feasible step, j = 1 of (3) gives |p_{k+1} - p^o_{k+1}| >= r >
+r_safe, or (inside the ring) not deeper than now: h_{k+1} >= min(0, h_k) with the true
+r_safe whenever the obstacles follow their prediction, as (2) did.
 
-Gains (decision, defaults in SafetySettings): alpha_1 = 1 /s, alpha_2 = 2 /s and
-margin_m = 0.1 m. In closed loop at 10 Hz with the unicycle limits of the paper, larger
-gains react later and turn more steps infeasible (the robot can only brake at 1 m/s^2);
-smaller ones are safe but slow. The margin has to cover the sampling error and the
-obstacle position noise (0.01 m per step) until the robot has reacted: 0.05 m let noisy
-runs enter the true disc, 0.1 m did not, except in the limiting case below.
+Gains (decision, defaults in SafetySettings): horizon_s = 3 s (the head-on closing speed of
+the scenarios, ~1.8 m/s, times T covers the braking distance and an escape arc), margin_m =
+0.1 m (obstacle position noise 0.01 m per step; the rollout itself has no sampling error),
+alpha_1 = 1 /s, alpha_2 = 2 /s for the HOCBF candidate (1)-(2).
 
-Known limitation. h is a distance, so when the robot heads straight at an obstacle
-(d . e_perp ~ 0) steering has almost no effect on (1): the filter brakes and reverses
-rather than turning, and an obstacle coming head-on faster than |v_min| (0.5 m/s) cannot
-be escaped. Going around obstacles is the planner's job; the filter only keeps h >= 0.
+Known limitation. Constant-velocity prediction: an obstacle that turns is only seen when it
+does. An obstacle coming head-on faster than |v_min| (0.5 m/s) from within ~3.5 m cannot be
+escaped (turning takes pi/(2 omega_max) ~ 3 s); the filter then brakes (4). Going around
+obstacles is the planner's job; the filter keeps a way out.
 
 Statuses: "bypassed" (safety.enabled = false: the nominal is returned untouched),
-"no_obstacles", "nominal_safe" (the nominal is admissible and satisfies (1)-(2): returned
-bit-exact, no QP solved), otherwise Clarabel's status of the hard QP ("Solved", ...).
+"no_obstacles", "nominal_safe", "filtered", "infeasible", "recovering", "invalid_input".
+qp_ms is the wall-clock time of the candidate search (QP and rollouts), 0 for the nominal.
 
 Outputs are bit-identical for identical inputs (qp_ms excepted): no randomness, fixed
 problem structure, a single-threaded solver with a fixed factorisation.
@@ -126,15 +136,28 @@ RELAXATION_WEIGHT = 1e3
 # changes them (e.g. v = 0 and the obstacle abeam), and dividing by ~0 would wreck scaling.
 _MIN_ROW_NORM = 1e-9
 
+# Candidate first commands: a GRID_POINTS x GRID_POINTS grid over the admissible box, and
+# SEGMENT_POINTS points on the segment from the nominal to the best safe candidate.
+GRID_POINTS = 9
+SEGMENT_POINTS = 16
+
+# Inside the inflated disc (obstacle noise pushed it there) the predicted depth must shrink
+# by this fraction per second, or noise would walk a standing obstacle into a waiting robot.
+RECOVERY_RATE = 1.0
+
+
+def _toward(value: float, target: float, max_step: float) -> float:
+    return value + max(-max_step, min(max_step, target - value))
+
 
 @dataclass(frozen=True)
 class SafetyOutput:
     command: Command      # filtered (v_mps, omega_radps); rate_Mbps passes through unchanged
     intervened: bool      # True when the command differs from the nominal beyond a tolerance
     min_barrier: float    # min over obstacles of h = |p - p_o|^2 - r_safe^2 (m^2); +inf if none
-    qp_ms: float          # wall-clock time of the QP solve (0 when no QP was solved)
+    qp_ms: float          # wall-clock time of the candidate search, QP included (0: nominal kept)
     status: str           # solver status, or "bypassed", "no_obstacles", "nominal_safe", ...
-    feasible: bool        # False when the QP was infeasible (least-violating fallback used)
+    feasible: bool        # False: no safe candidate (ranked fallback (4)), or already inside
 
 
 @dataclass(frozen=True)
@@ -205,6 +228,14 @@ class CbfFilter:
         self.alpha1 = safety.alpha1
         self.alpha2 = safety.alpha2
         self.weights = np.array([safety.accel_weight, safety.omega_weight])
+        self.r_horizon = safety.r_safe_m + safety.margin_m
+        self.horizon_steps = max(1, int(round(safety.horizon_s / self.dt)))
+        robot = scenario.robot
+        speeds = (robot.v_min_mps, 0.0, robot.v_max_mps / 3.0, robot.v_max_mps)
+        turns = (-robot.omega_max_radps, 0.0, robot.omega_max_radps)
+        self._backup_v = np.array([s for s in speeds for _ in turns])
+        self._backup_w = np.array([t for _ in speeds for t in turns])
+        self._n_backups = len(self._backup_v) + 1          # the last one holds the command
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         # One thread and a fixed factorisation: bit-identical results run after run.
@@ -241,6 +272,57 @@ class CbfFilter:
                         - min(0.0, h_now))
         return Conditions(G, c)
 
+    # ------------------------------------------------------------------ rollouts
+    def rollout(self, obs: Observation, cand_v: np.ndarray, cand_w: np.ndarray):
+        """Predicted barrier of every candidate first command followed by every backup.
+
+        Returns (values, first_violation): values[c, b, t] = min over obstacles of
+        s_o(t+1) - r_hor - tau_o, the signed gap (m) at step t+1 of candidate c followed by
+        backup b (module docstring, (3)); first_violation[c, b] is the first t with a
+        negative value, H if there is none.
+        """
+        dt, H = self.dt, self.horizon_steps
+        robot = self.scenario.robot
+        pose = obs.pose
+        C = len(cand_v)
+        ox0 = np.array([o.x_m for o in obs.obstacles])
+        oy0 = np.array([o.y_m for o in obs.obstacles])
+        ovx = np.array([o.vx_mps for o in obs.obstacles])
+        ovy = np.array([o.vy_mps for o in obs.obstacles])
+        r = self.r_horizon
+        tau = np.minimum(0.0, np.hypot(pose.x_m - ox0, pose.y_m - oy0) - r)   # (N,)
+        # inside the inflated disc: the allowed depth shrinks by RECOVERY_RATE per second
+        shrink = (1.0 - min(1.0, RECOVERY_RATE * dt)) ** np.arange(1, H + 1)
+        target_v = np.empty((C, self._n_backups))
+        target_w = np.empty((C, self._n_backups))
+        target_v[:, :-1], target_w[:, :-1] = self._backup_v, self._backup_w
+        target_v[:, -1], target_w[:, -1] = cand_v, cand_w                        # hold
+        v = np.repeat(np.asarray(cand_v, float)[:, None], self._n_backups, axis=1)
+        w = np.repeat(np.asarray(cand_w, float)[:, None], self._n_backups, axis=1)
+        x = np.full_like(v, pose.x_m)
+        y = np.full_like(v, pose.y_m)
+        th = np.full_like(v, pose.theta_rad)
+        dv, dw = robot.accel_max_mps2 * dt, robot.alpha_max_radps2 * dt
+        values = np.empty((C, self._n_backups, H))
+        for t in range(H):
+            x = x + v * np.cos(th) * dt
+            y = y + v * np.sin(th) * dt
+            th = th + w * dt
+            ox, oy = ox0 + ovx * ((t + 1) * dt), oy0 + ovy * ((t + 1) * dt)
+            gap = np.hypot(x[..., None] - ox, y[..., None] - oy) - r - tau * shrink[t]
+            values[:, :, t] = gap.min(axis=2)
+            v = np.clip(v + np.clip(target_v - v, -dv, dv), robot.v_min_mps, robot.v_max_mps)
+            w = np.clip(w + np.clip(target_w - w, -dw, dw), -robot.omega_max_radps,
+                        robot.omega_max_radps)
+        negative = values < 0.0
+        first = np.where(negative.any(axis=2), negative.argmax(axis=2), H)
+        return values, first
+
+    def safe(self, obs: Observation, cand_v: np.ndarray, cand_w: np.ndarray) -> np.ndarray:
+        """(3): some backup keeps every predicted gap >= 0 over the horizon."""
+        _, first = self.rollout(obs, cand_v, cand_w)
+        return (first >= self.horizon_steps).any(axis=1)
+
     # ------------------------------------------------------------------ step
     def make_step(self, obs: Observation, nominal: Command) -> SafetyOutput:
         pose = obs.pose
@@ -258,25 +340,64 @@ class CbfFilter:
             v, omega = box.clip(nominal.v_mps, nominal.omega_radps)
             return self._output(nominal, box, v, omega, min_barrier, 0.0, "no_obstacles", True)
 
-        cond = self.conditions(obs)
-        v_prev = obs.last_command.v_mps
-        u_nom = np.array([(nominal.v_mps - v_prev) / self.dt, nominal.omega_radps])
-        # The nominal itself is admissible and safe: return it as is (bit-exact, no solve).
-        if box.contains(nominal.v_mps, nominal.omega_radps) and cond.satisfied(*u_nom):
+        # The nominal itself is admissible and safe over the horizon: returned bit-exact.
+        nominal_ok = box.contains(nominal.v_mps, nominal.omega_radps)
+        if nominal_ok and self.safe(obs, np.array([nominal.v_mps]),
+                                    np.array([nominal.omega_radps]))[0]:
             return SafetyOutput(nominal, False, min_barrier, 0.0, "nominal_safe", True)
 
         start = time.perf_counter()
-        status, u = self._solve(cond, box, v_prev, u_nom, relaxed=False)
-        feasible = status in _ACCEPTED_STATUSES
-        if not feasible:
-            relaxed_status, u = self._solve(cond, box, v_prev, u_nom, relaxed=True)
-            if relaxed_status not in _ACCEPTED_STATUSES:
-                status = f"{status}; relaxed {relaxed_status}; braking"
-                u = np.array([(box.clip(0.0, 0.0)[0] - v_prev) / self.dt,
-                              obs.last_command.omega_radps])
+        v_prev, w_prev = obs.last_command.v_mps, obs.last_command.omega_radps
+        v_nom, w_nom = box.clip(nominal.v_mps, nominal.omega_radps)
+        cands = [(v_nom, w_nom)]
+        # the HOCBF-QP's answer (1)-(2), when it has one
+        cond = self.conditions(obs)
+        u_nom = np.array([(nominal.v_mps - v_prev) / self.dt, nominal.omega_radps])
+        qp_status, u = self._solve(cond, box, v_prev, u_nom, relaxed=False)
+        if qp_status in _ACCEPTED_STATUSES:
+            cands.append(box.clip(v_prev + float(u[0]) * self.dt, float(u[1])))
+        # the first step of every backup from the current command (recursive feasibility)
+        robot, dt = self.scenario.robot, self.dt
+        for tv, tw in zip(self._backup_v, self._backup_w):
+            cands.append(box.clip(_toward(v_prev, tv, robot.accel_max_mps2 * dt),
+                                  _toward(w_prev, tw, robot.alpha_max_radps2 * dt)))
+        # a grid over the admissible box
+        gv = np.linspace(box.v_lo, box.v_hi, GRID_POINTS)
+        gw = np.linspace(box.omega_lo, box.omega_hi, GRID_POINTS)
+        cands += [(a, b) for a in gv for b in gw]
+        cand = np.array(cands)
+        cost = self._cost(cand, v_prev, nominal)
+        values, first = self.rollout(obs, cand[:, 0], cand[:, 1])
+        H = self.horizon_steps
+        ok = (first >= H).any(axis=1)
+        if ok.any():
+            # inside a true disc already (h < 0): recovering, but reported as infeasible
+            feasible = min_barrier >= 0.0
+            status = "filtered" if feasible else "recovering"
+            idx = np.flatnonzero(ok)
+            best = cand[idx[np.argmin(cost[idx])]]
+            # the closest safe point on the segment from the (clipped) nominal to it
+            lam = np.linspace(0.0, 1.0, SEGMENT_POINTS + 1)[1:]
+            seg = np.array([v_nom, w_nom]) + lam[:, None] * (best - np.array([v_nom, w_nom]))
+            seg_ok = self.safe(obs, seg[:, 0], seg[:, 1])
+            choice = seg[np.argmax(seg_ok)] if seg_ok.any() else best
+        else:
+            # (4): the largest J (least predicted penetration over the horizon, to 1 mm),
+            # then the latest first violation, then the cost
+            status, feasible = "infeasible", False
+            t_best = first.max(axis=1)                                       # (C,)
+            horizon_min = values.min(axis=2).max(axis=1)                     # J, (C,)
+            order = np.lexsort((cost, -t_best, -np.round(horizon_min, 3)))
+            choice = cand[order[0]]
         qp_ms = (time.perf_counter() - start) * 1e3
-        v, omega = box.clip(v_prev + float(u[0]) * self.dt, float(u[1]))
+        v, omega = box.clip(float(choice[0]), float(choice[1]))
         return self._output(nominal, box, v, omega, min_barrier, qp_ms, status, feasible)
+
+    def _cost(self, cand: np.ndarray, v_prev: float, nominal: Command) -> np.ndarray:
+        """w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2, a = (v - v_prev)/dt."""
+        da = (cand[:, 0] - nominal.v_mps) / self.dt
+        dw = cand[:, 1] - nominal.omega_radps
+        return self.weights[0] * da * da + self.weights[1] * dw * dw
 
     # ------------------------------------------------------------------ internals
     def _solve(self, cond: Conditions, box: InputBox, v_prev: float, u_nom: np.ndarray,
@@ -285,7 +406,8 @@ class CbfFilter:
         s >= 0, i.e. A x <= b).
 
         relaxed=False: the hard QP of the module docstring.
-        relaxed=True: the least-violating admissible input. Each condition row is scaled
+        relaxed=True (not used by make_step since the predictive ranking (4) replaced it):
+        the least-violating admissible input. Each condition row is scaled
         to unit gradient (its value becomes a signed distance in input space) and gets a
         slack sigma_i >= 0 with the exact L1 penalty RELAXATION_WEIGHT sigma_i; rows no
         input can change are left out. Returns (status, u) with u finite or a NaN pair.
