@@ -6,6 +6,8 @@ the vectorised LOS/CNR map is checked against the channel model's scalar functio
 
 from __future__ import annotations
 
+import os
+
 import math
 import shutil
 from pathlib import Path
@@ -112,9 +114,13 @@ def traces(tmp_path_factory):
     runs = {"compare/proposed": [("planner.method", "proposed")],
             "compare/motion": [("planner.method", "motion_baseline")],
             "psi100": [("planner.method", "proposed"), ("buffer.psi_Mbps", 100.0)]}
+    from tests.conftest import _children_of
+    before = set(_children_of(os.getpid()))
     for name, overrides in runs.items():
         scenario, _ = load_scenario(SCENARIO1, [("max_duration_s", 2.0), *overrides])
         Lockstep(scenario, text, root / name).run()
+    left = set(_children_of(os.getpid())) - before
+    assert not left, f"processes left behind: {left}"
     return root
 
 
@@ -195,7 +201,7 @@ def test_map_agrees_with_recorded_link(traces):
     assert run.tx_power_W.shape == run.t_s.shape and np.isfinite(run.tx_power_W).all()
 
 
-def test_lowest_seed_by_default(traces, tmp_path):
+def test_lowest_seed_by_default(traces, tmp_path, no_leftover_processes):
     """Runs of two seeds: the default draws the lowest only; all_seeds draws both."""
     root = tmp_path / "seeds"
     shutil.copytree(traces / "compare" / "motion", root / "seed1")
