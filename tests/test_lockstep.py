@@ -223,3 +223,26 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     while time.monotonic() < deadline and any(_alive(pid) for pid in services):
         time.sleep(0.1)
     assert not [pid for pid in services if _alive(pid)], "services outlived their orchestrator"
+
+
+def test_a_double_ctrl_c_exits_130_and_leaves_no_process(short_scenario_file, tmp_path,
+                                                          no_leftover_processes):
+    """Two SIGINTs back to back (Python may coalesce them into one; if the second lands during
+    the clean shutdown, it forces the exit): either way exit 130 and no process left."""
+    path = short_scenario_file(duration=30.0)
+    out = tmp_path / "forced"
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out),
+                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    trace = out / "trace.mcap"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
+        time.sleep(0.05)
+    children = _descendants(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(pid) for pid in children):
+        time.sleep(0.05)
+    assert not [pid for pid in children if _alive(pid)]
