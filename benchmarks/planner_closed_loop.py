@@ -34,10 +34,10 @@ from services import protocol as p  # noqa: E402
 METHODS = ("proposed", "motion_baseline", "comm_baseline")
 
 
-def run(path: str, method: str, horizon: int, seed: int | None, overrides: list[str]) -> dict:
-    sets = [f"planner.method={method}", f"planner.horizon={horizon}", *overrides]
-    if seed is not None:
-        sets.append(f"seed={seed}")
+def closed_loop_with_solver_stats(path: str, sets: list[str]):
+    """One in-process closed loop; returns (result, solve_ms per step, iterations per step).
+
+    Shared with benchmarks/planner_speed.py."""
     scenario, _ = load_scenario(path, [parse_override(s) for s in sets])
     solve_ms: list[float] = []
     iterations: list[int] = []
@@ -48,8 +48,15 @@ def run(path: str, method: str, horizon: int, seed: int | None, overrides: list[
             solve_ms.append(stats["solve_ms"])
             iterations.append(stats["iterations"])
 
+    return run_inprocess(scenario, on_step=on_step), solve_ms, iterations
+
+
+def run(path: str, method: str, horizon: int, seed: int | None, overrides: list[str]) -> dict:
+    sets = [f"planner.method={method}", f"planner.horizon={horizon}", *overrides]
+    if seed is not None:
+        sets.append(f"seed={seed}")
     t0 = time.perf_counter()
-    result = run_inprocess(scenario, on_step=on_step)
+    result, solve_ms, iterations = closed_loop_with_solver_stats(path, sets)
     wall_s = time.perf_counter() - t0
     warm = np.asarray(solve_ms[1:]) if len(solve_ms) > 1 else np.asarray([np.nan])
     its = np.asarray(iterations[1:]) if len(iterations) > 1 else np.asarray([0])

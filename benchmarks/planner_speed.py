@@ -29,9 +29,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from orchestrator.inprocess import run_inprocess  # noqa: E402
-from orchestrator.scenario import load_scenario, parse_override  # noqa: E402
-from services import protocol as p  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from planner_closed_loop import closed_loop_with_solver_stats  # noqa: E402
 
 PAPER_MS = {30: 34.0, 40: 55.0}
 MODES = ("ipopt", "sqp_rti")
@@ -41,17 +40,7 @@ def run(path: str, mode: str, horizon: int, seed: int, method: str, jit: bool,
         overrides: list[str]) -> dict:
     sets = [f"planner.method={method}", f"planner.horizon={horizon}", f"planner.solver={mode}",
             f"planner.jit={'true' if jit else 'false'}", f"seed={seed}", *overrides]
-    scenario, _ = load_scenario(path, [parse_override(s) for s in sets])
-    solve_ms: list[float] = []
-    iterations: list[int] = []
-
-    def on_step(step: int, produced: dict) -> None:
-        stats = produced.get(p.PLANNER_STATS)
-        if stats is not None:
-            solve_ms.append(stats["solve_ms"])
-            iterations.append(stats["iterations"])
-
-    result = run_inprocess(scenario, on_step=on_step)
+    result, solve_ms, iterations = closed_loop_with_solver_stats(path, sets)
     s = result.summary
     return {"ms": solve_ms[1:], "it": iterations[1:], "failures": s["planner_failures"],
             "energy": s["total_energy_J"], "collisions": s["collisions"],
