@@ -26,7 +26,7 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
     parser.add_argument("scenario", nargs=None if single_run else "?",
                         help="scenario file (TOML), e.g. scenarios/scenario1.toml")
     if single_run:
-        parser.add_argument("--method", choices=("proposed", "motion_baseline", "comm_baseline"),
+        parser.add_argument("--method", choices=METHODS,
                             help="override planner.method")
         parser.add_argument("--seed", type=int, help="override seed (obstacle noise, fading)")
     else:
@@ -39,6 +39,17 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
                              "or --set obstacles.0.noise_std_m=0.05; see docs/scenarios.md")
     from orchestrator.traces import add_channel_trace_argument
     add_channel_trace_argument(parser)
+
+
+METHODS = ("proposed", "motion_baseline", "comm_baseline")
+
+
+def _batch_args(parser: argparse.ArgumentParser, default_methods: list[str]) -> None:
+    """The options every batch command (compare, sweep) shares."""
+    parser.add_argument("--methods", nargs="+", default=default_methods, choices=METHODS,
+                        help=f"methods to run (default: {' '.join(default_methods)})")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="runs in parallel (default: number of cores)")
 
 
 def _overrides(args) -> list[tuple[str, object]]:
@@ -296,9 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--random-scenarios", type=int, metavar="N",
                      help="instead of SCENARIO: compare over N scenarios drawn from the random family "
                           "(cosim scenario random --seed 1..N)")
-    cmp.add_argument("--methods", nargs="+", default=["proposed", "motion_baseline", "comm_baseline"],
-                     choices=("proposed", "motion_baseline", "comm_baseline"), help="methods to run")
-    cmp.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: number of cores)")
+    _batch_args(cmp, default_methods=list(METHODS))
     cmp.add_argument("--out", help="output directory (default runs/compare-<name>)")
     cmp.set_defaults(func=cmd_compare)
 
@@ -311,11 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(sw, single_run=False)
     sw.add_argument("--grid", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
                     help="one axis of the grid, e.g. buffer.psi_Mbps=100,500,1000 (repeatable)")
-    sw.add_argument("--methods", nargs="+", default=["proposed"],
-                    choices=("proposed", "motion_baseline", "comm_baseline"),
-                    help="methods to run (default: proposed)")
     sw.add_argument("--seeds", type=_seeds, default=_seeds("1"), help="e.g. 1-5 (default 1)")
-    sw.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: number of cores)")
+    _batch_args(sw, default_methods=["proposed"])
     sw.add_argument("--cluster", metavar="tcp://HOST:8786",
                     help="run on an existing Dask distributed scheduler instead of a local pool")
     sw.add_argument("--out", help="output directory (default runs/sweep-<name>)")
