@@ -230,6 +230,11 @@ class PlannerSettings:
     solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
                                        "with the warm start gives ~3 iterations per step)",
                                  lo=1e-12, hi=1.0, lo_open=True)
+    acceptable_iterations: int = _f(3, "Ipopt 'acceptable_iter': a solve also ends after this "
+                                       "many consecutive iterates below the acceptable "
+                                       "tolerance 1e-2; 1 stops at the first (measured on "
+                                       "scenario 2: ~25 % faster, +0.4 % energy)",
+                                    lo=0, hi=1000)
     warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",
                                    lo=1e-12, hi=1.0, lo_open=True)

@@ -82,9 +82,15 @@ Numerics (NOTES-solvers.md, and measured on scenarios 1 and 2 in closed loop)
   reference-tracking rollout (up to planner.cold_max_iterations). Every later step is a
   primal-dual warm start from the previous solution shifted by one stage
   (warm_start_init_point, mu_init = planner.warm_start_mu_init), adaptive barrier update,
-  'acceptable' exit after 3 iterations below 1e-2. Decision vector and constraint rows are
-  laid out stage by stage (OCP form: w = [x_0, u_0, ..., x_N], x_j = [z_j, u_{j-1}],
-  u_j = [inputs, slacks], x_0 fixed by equality rows), so the shift is a block copy.
+  'acceptable' exit after planner.acceptable_iterations iterations below 1e-2; MUMPS
+  without permuting or numerical scaling and no residual check per linear solve
+  (fast_step_computation). Decision vector and constraint rows are laid out stage by
+  stage (OCP form: w = [x_0, c_0, ..., x_N], x_j = [z_j, u_{j-1}], c_j = [du_j, slacks],
+  u_j = u_{j-1} + du_j, x_0 fixed by equality rows), so the shift is a block copy, and
+  the rate limits and input bounds are variable bounds, not constraint rows.
+- fatrop is not offered: CasADi 3.8's fatrop interface passes no dual start (only x and
+  u) and rebuilds the solver on every call, so it cannot be warm-started the way the
+  speed depends on (measured here: 7 iterations median, 18 mean, against Ipopt's 2 / 5).
 
 Solver modes (planner.solver; services/planner/solvers.py)
 - 'ipopt' (default): the converged interior-point solve above.
@@ -93,8 +99,9 @@ Solver modes (planner.solver; services/planner/solvers.py)
   shifted previous solution, each one QP solved by HPIPM (OCP structure detected from
   the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
-  curvature, 1e-6 on the diagonal. A failed QP is replaced by a warm Ipopt solve in the
-  same step (status 'rti_qp_failed:ipopt:...'). Full steps, no line search.
+  curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 100, at most 50
+  iterations. A failed QP is replaced by a warm Ipopt solve in the same step (status
+  'rti_qp_failed:ipopt:...'). Full steps, no line search.
 - planner.jit: the solver's functions as C, compiled once per problem with gcc at
   construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
@@ -165,10 +172,11 @@ class NmpcPlanner:
         self.n_slack = int(self.has_comm) + int(self.has_buffer_constraints) + int(self.n_obs > 0)
         self.solver_kind = pl.solver
         self.nxa = _NZ + self.nu                 # augmented state [z_j, u_{j-1}]
-        self.nuc = self.nu + self.n_slack        # stage control [inputs_j, slacks_j]
+        self.nuc = self.nu + self.n_slack        # stage control [du_j, slacks_j]
         self.n_stage = self.nxa + self.nuc
-        # Rows of one stage: gap (nxa), rate limits, R_max_P, buffer, obstacles.
-        self.n_g_block = (self.nxa + self.nu + int(self.has_comm)
+        # Rows of one stage: gap (nxa), R_max_P, buffer, obstacles (the rate limits are
+        # bounds on du_j, the input bounds are bounds on the state's copy of u_j).
+        self.n_g_block = (self.nxa + int(self.has_comm)
                           + 2 * int(self.has_buffer_constraints) + self.n_obs)
 
         ch, rb, buf = scenario.channel, scenario.robot, scenario.buffer
@@ -305,11 +313,12 @@ class NmpcPlanner:
         return w, lam_x, lam_g, True, "rti", qp_iterations
 
     def _trajectory(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inputs u_0..u_{N-1} (N x nu) and states z_1..z_N (N x 4) of a decision vector."""
+        """Inputs u_0..u_{N-1} (N x nu) and states z_1..z_N (N x 4) of a decision vector.
+
+        u_j and z_{j+1} are both read off x_{j+1} = [z_{j+1}, u_j]."""
         blocks = w[:self.N * self.n_stage].reshape(self.N, self.n_stage)
-        inputs = blocks[:, self.nxa:self.nxa + self.nu]
-        states = np.vstack([blocks[1:, :_NZ], w[None, self.N * self.n_stage:][:, :_NZ]])
-        return inputs, states
+        x_next = np.vstack([blocks[1:, :self.nxa], w[None, self.N * self.n_stage:]])
+        return x_next[:, _NZ:_NZ + self.nu], x_next[:, :_NZ]
 
     # ------------------------------------------------------------------ reference
     def reference_positions(self, t_s: float) -> np.ndarray:
@@ -372,14 +381,17 @@ class NmpcPlanner:
         w = ca.SX.sym("w", self.n_w)
         p = ca.SX.sym("p", n_p)
 
-        # Stage-structured layout (what fatrop's and HPIPM's structure detection read):
-        # decision vector w = [x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N] with the state
-        # x_j = [z_j, u_{j-1}] (the previous input rides along, so that the rate limits and
-        # l_a are stage-wise) and the control u_j = [inputs_j, slacks_j]; x_0 is a variable
-        # fixed by an equality row. Constraint rows: per stage [gap_j (nxa), con_j], with the
-        # rows x_0 = (z_k, u_prev) appended to con_0; gap_j = F(x_j, u_j) - x_{j+1}. The
-        # buffer and obstacle rows on z_{j+1} are written through f(z_j, u_j), so every
-        # row of stage j depends on (x_j, u_j) only.
+        # Stage-structured layout (what HPIPM's structure detection reads): decision vector
+        # w = [x_0, c_0, x_1, c_1, ..., x_{N-1}, c_{N-1}, x_N] with the state
+        # x_j = [z_j, u_{j-1}] (the previous input rides along) and the control
+        # c_j = [du_j, slacks_j]: the input applied at stage j is u_j = u_{j-1} + du_j.
+        # So the rate limits |u_j - u_{j-1}| <= a dt are bounds on du_j and the input
+        # bounds are bounds on the copy of u_j in x_{j+1}: no constraint rows for either
+        # (measured: 3 fewer rows and slacks per stage in Ipopt's KKT system, the same
+        # optimum). x_0 is a variable fixed by equality rows. Constraint rows: per stage
+        # [gap_j (nxa), con_j], with the rows x_0 = (z_k, u_prev) appended to con_0;
+        # gap_j = F(x_j, c_j) - x_{j+1}. The buffer and obstacle rows on z_{j+1} are
+        # written through f(z_j, u_j), so every row of stage j depends on (x_j, c_j) only.
         # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.
         z_init = p[0:_NZ]
         u_prev = p[_NZ:_NZ + 3]
@@ -429,7 +441,8 @@ class NmpcPlanner:
         for j in range(N):
             x, uc = state(j), control(j)
             z, u_before = x[0:_NZ], x[_NZ:]
-            u = uc[0:nu]
+            du = uc[0:nu]
+            u = u_before + du
             slacks = uc[nu:]
             v, omega = u[0], u[1]
             rate = full_input(u)[2]
@@ -438,7 +451,7 @@ class NmpcPlanner:
             # Stage cost l_u + l_z + l_g (+ delta P_T) at j, l_a between u_{j-1} and u_j.
             quad_cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
             if j >= 1:
-                quad_cost += ca.sum1(Wa * (u - u_before) ** 2)
+                quad_cost += ca.sum1(Wa * du ** 2)
 
             # Dynamics f(z_j, u_j), and the gap row of the augmented state.
             f = ca.vertcat(z[0] + v * ca.cos(z[2]) * dt,
@@ -446,7 +459,6 @@ class NmpcPlanner:
                            z[2] + omega * dt,
                            z[3] + (psi_Mbps - 1000.0 * rate) * dt)
             rows.append(ca.vertcat(f, u) - state(j + 1))
-            rows.append(u - u_before)  # rate limit (bounds in lbg/ubg)
 
             k = 0
             if self.has_comm:
@@ -483,8 +495,8 @@ class NmpcPlanner:
 
         # Row bounds: one stage block [gap, con] repeated, x_0's rows after stage 0's.
         inf = np.inf
-        lbg_block = [0.0] * nxa + list(-self.input_step[:nu])
-        ubg_block = [0.0] * nxa + list(self.input_step[:nu])
+        lbg_block = [0.0] * nxa
+        ubg_block = [0.0] * nxa
         if self.has_comm:
             lbg_block += [-inf]; ubg_block += [0.0]
         if self.has_buffer_constraints:
@@ -526,7 +538,13 @@ class NmpcPlanner:
             # (a new stage at the end, an intervention of the safety filter), and with the
             # monotone update and a tiny mu Ipopt crawls along the bounds.
             "ipopt.mu_strategy": "adaptive",
-            "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3,
+            "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": pl.acceptable_iterations,
+            # Measured (benchmarks/planner_speed.py, paired on the same observations):
+            # MUMPS without its permuting and numerical scaling, and no residual check of
+            # each linear solve, cut the solve time by ~20 % with the same iterates (the
+            # KKT system is small and well scaled by hand, see above).
+            "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
+            "ipopt.fast_step_computation": "yes",
             "error_on_fail": False,
         }
         ipopt_warm = dict(ipopt_base)
@@ -568,7 +586,10 @@ class NmpcPlanner:
             if jit:
                 lib = solvers.compiled_library("nmpc_rti", [qp_data])
                 qp_data = ca.external("nmpc_rti_data", lib)
-            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50,
+            # HPIPM's initial barrier mu0 = 100 instead of its default: measured on 20 seeds
+            # of scenario 2, the QPs that ran into the 50-iteration limit (and were then
+            # replaced by an Ipopt solve, the p99 of the step time) converge.
+            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50, "mu0": 100.0,
                                                   "warm_start": False}, inf=1e4)
 
 
@@ -612,10 +633,12 @@ class NmpcPlanner:
             x_min, x_max, y_min, y_max = x_min - widen, x_max + widen, y_min - widen, y_max + widen
         inf = np.inf
         x_free = [-inf] * self.nxa
-        x_lo = [x_min, y_min, -inf, -inf] + [-inf] * self.nu
-        x_hi = [x_max, y_max, inf, inf] + [inf] * self.nu
-        u_lo = list(self.input_lo[:self.nu]) + [0.0] * self.n_slack
-        u_hi = list(self.input_hi[:self.nu]) + [inf] * self.n_slack
+        # x_j = [z_j, u_{j-1}]: the workspace and the input bounds; c_j = [du_j, slacks_j]:
+        # the rate limits and s >= 0.
+        x_lo = [x_min, y_min, -inf, -inf] + list(self.input_lo[:self.nu])
+        x_hi = [x_max, y_max, inf, inf] + list(self.input_hi[:self.nu])
+        u_lo = list(-self.input_step[:self.nu]) + [0.0] * self.n_slack
+        u_hi = list(self.input_step[:self.nu]) + [inf] * self.n_slack
         # x_0 is fixed by its equality rows; x_1..x_N are in the workspace.
         lo = np.concatenate([x_free, u_lo, np.tile(x_lo + u_lo, self.N - 1), x_lo])
         hi = np.concatenate([[inf] * self.nxa, u_hi, np.tile(x_hi + u_hi, self.N - 1), x_hi])
@@ -667,18 +690,19 @@ class NmpcPlanner:
         """Decision vector of inputs u_0..u_{N-1}, states z_1..z_N (slacks 0) from z0."""
         u_prev = np.vstack([u_prev0[None, :], inputs[:-1]])
         zs = np.vstack([z0[None, :], states[:-1]])
-        blocks = np.hstack([zs, u_prev, inputs, np.zeros((self.N, self.n_slack))])
+        blocks = np.hstack([zs, u_prev, inputs - u_prev, np.zeros((self.N, self.n_slack))])
         last = np.concatenate([states[-1], inputs[-1]])
         return np.concatenate([blocks.ravel(), last])
 
     def _shift_primal(self, w: np.ndarray) -> np.ndarray:
-        """Drop stage 0, repeat the last input and extend the state by one step of f."""
+        """Drop stage 0, repeat the last input (du = 0) and extend the state by one step of f."""
         n = self.N * self.n_stage
         blocks = w[:n].reshape(self.N, self.n_stage)
         x_last = w[n:]
         shifted = np.vstack([blocks[1:], blocks[-1:]])
         shifted[-1, :self.nxa] = x_last
-        u_last = blocks[-1, self.nxa:self.nxa + self.nu]
+        shifted[-1, self.nxa:self.nxa + self.nu] = 0.0
+        u_last = x_last[_NZ:_NZ + self.nu]
         z_new = self._rollout(x_last[:_NZ], u_last[None, :])[0]
         return np.concatenate([shifted.ravel(), z_new, u_last])
 
