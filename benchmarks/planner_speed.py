@@ -63,7 +63,8 @@ def main() -> None:
 
     load0 = os.getloadavg()
     print(f"scenario {args.scenario}; method {args.method}; seeds {args.seeds[0]}.."
-          f"{args.seeds[-1]} ({len(args.seeds)}); jit {args.jit}; load average at start "
+          f"{args.seeds[-1]} ({len(args.seeds)}); jit {args.jit}; "
+          f"overrides {' '.join(args.overrides) or 'none'}; load average at start "
           f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)")
     print("solve time per step [ms] over the warm steps of all seeds; energy etc. per run")
     header = (f"{'mode':8s} {'N':>3s} | {'median':>6s} {'p90':>6s} {'p99':>6s} {'max':>6s} | "

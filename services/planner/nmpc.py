@@ -101,7 +101,9 @@ Solver modes (planner.solver; services/planner/solvers.py)
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
   curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 100, at most 50
   iterations. A failed QP is replaced by a warm Ipopt solve in the same step (status
-  'rti_qp_failed:ipopt:...'). Full steps, no line search.
+  'rti_qp_failed:ipopt:...'). Full steps, no line search. Measured: a lower iteration
+  limit does not pay (at 15, HPIPM's truncated steps derail the plan: 36 fallbacks and
+  +40 % energy over 20 seeds of scenario 2).
 - planner.jit: the solver's functions as C, compiled once per problem with gcc at
   construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
@@ -539,10 +541,11 @@ class NmpcPlanner:
             # monotone update and a tiny mu Ipopt crawls along the bounds.
             "ipopt.mu_strategy": "adaptive",
             "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": pl.acceptable_iterations,
-            # Measured (benchmarks/planner_speed.py, paired on the same observations):
-            # MUMPS without its permuting and numerical scaling, and no residual check of
-            # each linear solve, cut the solve time by ~20 % with the same iterates (the
-            # KKT system is small and well scaled by hand, see above).
+            # Measured on scenario 2, seeds 1-3, two planners solving every observation of
+            # the same closed loop in turn: MUMPS without its permuting and numerical
+            # scaling, and no residual check of each linear solve, cut the median solve
+            # time by ~24 % at the same closed-loop energy (the KKT system is small and
+            # scaled by hand, see above).
             "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
             "ipopt.fast_step_computation": "yes",
             "error_on_fail": False,
