@@ -35,20 +35,23 @@ METHODS = ("proposed", "motion_baseline", "comm_baseline")
 
 
 def closed_loop_with_solver_stats(path: str, sets: list[str]):
-    """One in-process closed loop; returns (result, solve_ms per step, iterations per step).
+    """One in-process closed loop; returns (result, solve_ms, iterations, statuses), the
+    last three per step.
 
     Shared with benchmarks/planner_speed.py."""
     scenario, _ = load_scenario(path, [parse_override(s) for s in sets])
     solve_ms: list[float] = []
     iterations: list[int] = []
+    statuses: list[str] = []
 
     def on_step(step: int, produced: dict) -> None:
         stats = produced.get(p.PLANNER_STATS)
         if stats is not None:
             solve_ms.append(stats["solve_ms"])
             iterations.append(stats["iterations"])
+            statuses.append(stats["status"])
 
-    return run_inprocess(scenario, on_step=on_step), solve_ms, iterations
+    return run_inprocess(scenario, on_step=on_step), solve_ms, iterations, statuses
 
 
 def run(path: str, method: str, horizon: int, seed: int | None, overrides: list[str]) -> dict:
@@ -56,7 +59,7 @@ def run(path: str, method: str, horizon: int, seed: int | None, overrides: list[
     if seed is not None:
         sets.append(f"seed={seed}")
     t0 = time.perf_counter()
-    result, solve_ms, iterations = closed_loop_with_solver_stats(path, sets)
+    result, solve_ms, iterations, _ = closed_loop_with_solver_stats(path, sets)
     wall_s = time.perf_counter() - t0
     warm = np.asarray(solve_ms[1:]) if len(solve_ms) > 1 else np.asarray([np.nan])
     its = np.asarray(iterations[1:]) if len(iterations) > 1 else np.asarray([0])
