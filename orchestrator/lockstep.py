@@ -144,6 +144,7 @@ class Lockstep:
         self.current_step: int | None = None
         self._partial: dict[str, dict] = {}   # messages of the step in progress
         self._last_record_ms = 0.0
+        self._recorder: Recorder | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         # Real-time mode: the clock's origin, steps whose planner answer is late (-> when the
         # deadline passed), and late answers waiting to be recorded (topic, message, lateness).
@@ -252,6 +253,7 @@ class Lockstep:
                 p.liveliness_key(self.run_id, "orchestrator"))
             recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
                                 {"endpoint": endpoint, "command": " ".join(sys.argv)})
+            self._recorder = recorder
             if self.spawn_services:
                 self._start_services(endpoint)
             else:
@@ -379,6 +381,13 @@ class Lockstep:
             time.sleep(max(0.0, tick_at - time.perf_counter()))
             realtime_deadline = tick_at + orch.realtime_budget_ms / 1e3
         t0 = time.perf_counter()
+        # The previous step's recording waits while this loop is busy: from the tick to
+        # channel/link it handles world/state and channel/link back to back; from then on
+        # it mostly waits for the planner, and the writer thread can have the GIL then.
+        # Measured (benchmarks/run_split.py --repeat 3, twice each way): orchestrator
+        # overhead median 0.68-0.72 ms against 0.78-0.83 ms, p90 1.5-1.6 against 1.9-2.0.
+        if self._recorder is not None:
+            self._recorder.hold()
         self._publish(session, p.TICK, p.make(p.TICK, step, t_s, {}))
         pending = {p.TICK, *p.PRODUCER}
         produced: dict[str, dict] = {}
@@ -443,6 +452,8 @@ class Lockstep:
             produced[topic] = message
             self._partial[topic] = message
             pending.discard(topic)
+            if topic == p.CHANNEL_LINK and self._recorder is not None:
+                self._recorder.release()
             if topic == p.SAFETY_COMMAND:
                 safety_arrival = work_started
                 if message["nominal_source"] != "planner":
@@ -451,6 +462,8 @@ class Lockstep:
                     pending -= missing
                     self._late_planner[step] = work_started
             overhead += time.perf_counter() - work_started
+        if self._recorder is not None:
+            self._recorder.release()
         cycle_ms = (time.perf_counter() - t0) * 1e3
         compute_ms = (produced[p.PLANNER_STATS]["solve_ms"] if p.PLANNER_STATS in produced else math.nan) \
             + produced[p.SAFETY_STATS]["qp_ms"]

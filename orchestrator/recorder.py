@@ -11,8 +11,11 @@ at most the step in progress.
 
 Encoding and writing happen on a writer thread, off the orchestrator's critical path: the
 orchestrator hands over the step's messages and goes on with the next tick while the
-thread writes and flushes them (a few tenths of a millisecond); ``close`` drains the queue
-before finishing the file. Errors on the writer thread are raised on the next call.
+thread writes and flushes them (a few tenths of a millisecond, holding the GIL); the
+orchestrator holds the thread (``hold``/``release``) while it relays the start of the next
+step, so the writing happens while the planner computes. ``close`` releases it and drains
+the queue before finishing the file. Errors on the writer thread are raised on the next
+call.
 """
 
 from __future__ import annotations
@@ -89,6 +92,10 @@ class Recorder:
         self._writer.flush()
         self._closed = False
         self._jobs: queue.Queue = queue.Queue()
+        # hold()/release(): the orchestrator holds the writer while it is busy (a job on
+        # this thread takes the GIL from the orchestrator's loop), see Lockstep._step.
+        self._may_write = threading.Event()
+        self._may_write.set()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -99,6 +106,7 @@ class Recorder:
             job = self._jobs.get()
             if job is None:
                 return
+            self._may_write.wait()
             if self._error is not None:
                 continue   # keep draining; the error is reported to the caller
             try:
@@ -137,6 +145,13 @@ class Recorder:
         self._jobs.put(("msg", topic, message))
         self.count += 1
 
+    def hold(self) -> None:
+        """Keep the writer thread from starting new jobs until release()."""
+        self._may_write.clear()
+
+    def release(self) -> None:
+        self._may_write.set()
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._jobs.put(("meta", name, data))
 
@@ -148,6 +163,7 @@ class Recorder:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            self.release()
             self._jobs.put(None)
             self._thread.join()
             try:
