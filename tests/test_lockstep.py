@@ -17,7 +17,7 @@ import pytest
 
 from orchestrator.inprocess import run_inprocess
 from orchestrator.lockstep import Lockstep, RunError
-from orchestrator.recorder import read_messages, read_metadata
+from orchestrator.recorder import Recorder, read_messages, read_metadata
 from orchestrator.scenario import load_scenario
 from services import protocol as p
 
@@ -246,3 +246,28 @@ def test_a_double_ctrl_c_exits_130_and_leaves_no_process(short_scenario_file, tm
     while time.monotonic() < deadline and any(_alive(pid) for pid in children):
         time.sleep(0.05)
     assert not [pid for pid in children if _alive(pid)]
+
+
+def test_held_recorder_writes_nothing_until_released_and_close_loses_nothing(tmp_path):
+    """hold() keeps the writer thread idle (the orchestrator holds it while it relays the
+    start of a step); release() lets it write; close() of a held recorder still writes
+    every message handed over."""
+    def message(step):
+        return p.make(p.TICK, step, step * 0.1, {})
+
+    path = tmp_path / "t.mcap"
+    rec = Recorder(path, "run", "", {}, {})
+    rec.hold()
+    rec.write(p.TICK, message(0))
+    rec.flush()
+    time.sleep(0.3)
+    assert rec._jobs.qsize() >= 1          # still waiting: the thread did not take it on
+    rec.release()
+    deadline = time.monotonic() + 5
+    while rec._jobs.qsize() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert rec._jobs.qsize() == 0
+    rec.hold()
+    rec.write(p.TICK, message(1))
+    rec.close()                            # held: close releases and drains
+    assert [m["step"] for _, _, m in read_messages(path)] == [0, 1]
