@@ -99,11 +99,12 @@ Solver modes (planner.solver; services/planner/solvers.py)
   shifted previous solution, each one QP solved by HPIPM (OCP structure detected from
   the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
-  curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 100, at most 50
-  iterations. A failed QP is replaced by a warm Ipopt solve in the same step (status
-  'rti_qp_failed:ipopt:...'). Full steps, no line search. Measured: a lower iteration
-  limit does not pay (at 15, HPIPM's truncated steps derail the plan: 36 fallbacks and
-  +40 % energy over 20 seeds of scenario 2).
+  curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 1e5 and residual
+  tolerances 1e-4 (a loose QP for one SQP step), at most 50 iterations. A failed QP is
+  replaced by a warm Ipopt solve in the same step (status 'rti_qp_failed:ipopt:...').
+  Full steps, no line search. Measured: a lower iteration limit does not pay (with the
+  earlier mu0 = 100 and tight tolerances, a limit of 15 truncated HPIPM's steps and
+  derailed the plan: 36 fallbacks and +40 % energy over 20 seeds of scenario 2).
 - planner.jit: the solver's functions as C, compiled once per problem with gcc at
   construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
@@ -548,6 +549,9 @@ class NmpcPlanner:
             # scaled by hand, see above).
             "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
             "ipopt.fast_step_computation": "yes",
+            # The multipliers of the parameters are not used: CasADi would spend a
+            # Jacobian evaluation on them after every solve (~4 % of a warm solve, paired).
+            "calc_lam_p": False,
             "error_on_fail": False,
         }
         ipopt_warm = dict(ipopt_base)
@@ -589,10 +593,18 @@ class NmpcPlanner:
             if jit:
                 lib = solvers.compiled_library("nmpc_rti", [qp_data])
                 qp_data = ca.external("nmpc_rti_data", lib)
-            # HPIPM's initial barrier mu0 = 100 instead of its default: measured on 20 seeds
-            # of scenario 2, the QPs that ran into the 50-iteration limit (and were then
-            # replaced by an Ipopt solve, the p99 of the step time) converge.
-            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50, "mu0": 100.0,
+            # HPIPM started at mu0 = 1e5 and stopped at residuals of 1e-4 (its 'speed'
+            # defaults: mu0 = 10, 1e-6 / 1e-8): the QP is the local model of one SQP step,
+            # so it need not be solved more exactly than the NLP (planner.solver_tolerance),
+            # and with the loose exit a large mu0 (the fake bounds at +-inf = 1e4 put the
+            # complementarity at that scale) lets HPIPM centre in a few steps. Measured on
+            # scenario 2, 20 seeds (benchmarks/planner_speed.py): 21 -> 6 QP iterations
+            # (median), 5.0 / 10.9 -> 2.1 / 4.6 ms per step (median / p99), same energy,
+            # no QP fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone
+            # ran into the 50-iteration limit (p90 25 ms).
+            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50, "mu0": 1e5,
+                                                  "res_g_max": 1e-4, "res_b_max": 1e-4,
+                                                  "res_d_max": 1e-4, "res_m_max": 1e-4,
                                                   "warm_start": False}, inf=1e4)
 
 
