@@ -1,6 +1,7 @@
 """Where the time of a whole `cosim run` goes, per 100 ms cycle (run by hand).
 
     .venv/bin/python benchmarks/run_split.py [SCENARIO.toml] [--method M] [--seed S] [--repeat R]
+        [--set KEY=VALUE ...]      # e.g. --set planner.solver=sqp_rti
 
 Runs the scenario in lockstep as `cosim run` does (four service processes over Zenoh on
 loopback) and splits each cycle (tick published -> last message of the step received) into:
@@ -25,7 +26,7 @@ sys.path.insert(0, str(REPO))
 
 from orchestrator.lockstep import Lockstep  # noqa: E402
 from orchestrator.recorder import read_messages  # noqa: E402
-from orchestrator.scenario import load_scenario  # noqa: E402
+from orchestrator.scenario import load_scenario, parse_override  # noqa: E402
 from services import protocol as p  # noqa: E402
 
 
@@ -57,8 +58,12 @@ def main() -> int:
     parser.add_argument("--method", default="proposed")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--repeat", type=int, default=1, help="runs to pool (default 1)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="scenario override, as for `cosim run --set`")
     args = parser.parse_args()
-    scenario, _ = load_scenario(args.scenario, [("planner.method", args.method), ("seed", args.seed)])
+    overrides = [("planner.method", args.method), ("seed", args.seed),
+                 *(parse_override(s) for s in args.overrides)]
+    scenario, _ = load_scenario(args.scenario, overrides)
     pooled: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeat):
@@ -69,8 +74,9 @@ def main() -> int:
                 pooled.setdefault(k, []).extend(v)
     n = len(pooled["cycle"])
     median_cycle = float(np.median(pooled["cycle"]))
-    print(f"{scenario.name} / {args.method} / seed {args.seed}: {n} steps (step 0 excluded), "
-          f"{args.repeat} run(s)")
+    print(f"{scenario.name} / {args.method} / seed {args.seed} / solver {scenario.planner.solver}"
+          f"{' / ' + ' '.join(args.overrides) if args.overrides else ''}: {n} steps "
+          f"(step 0 excluded), {args.repeat} run(s)")
     print(f"{'part':<14}{'median ms':>10}{'p90 ms':>9}{'p99 ms':>9}{'share of median cycle':>24}")
     for part, values in pooled.items():
         arr = np.asarray(values)
