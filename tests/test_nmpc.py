@@ -370,3 +370,25 @@ def test_solver_prints_nothing(capfd):
     captured = capfd.readouterr()
     assert captured.out == "" and captured.err == ""
 
+
+
+def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
+    """The real-time mode in closed loop (Scenario 2, seed 1, in-process): it reaches the
+    goal without collision, every warm step is one QP that HPIPM solved (no fallback to
+    Ipopt), and the QPs are cheap: the loose exit from a large barrier (mu0 = 1e5,
+    residuals 1e-4) needs 6 HPIPM iterations at the median on this run, where HPIPM's
+    tight defaults with mu0 = 100 needed ~21. Iteration counts, unlike times, are
+    deterministic for the same inputs."""
+    from dataclasses import replace
+
+    from orchestrator.inprocess import run_inprocess
+    from services import protocol as p
+
+    sc = replace(scenario2, planner=replace(scenario2.planner, solver="sqp_rti"))
+    run = run_inprocess(sc)
+    assert run.summary["reached_goal"] and run.summary["collisions"] == 0
+    stats = [m for topic, m in run.messages if topic == p.PLANNER_STATS]
+    warm = stats[1:]
+    assert len(warm) > 100
+    assert all(m["status"] == "rti" for m in warm), {m["status"] for m in warm}
+    assert np.median([m["iterations"] for m in warm]) <= 10
