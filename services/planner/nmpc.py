@@ -305,7 +305,7 @@ class NmpcPlanner:
         qp_iterations = 0
         for _ in range(self.scenario.planner.rti_iterations):
             w_new, lam_x, lam_g, ok, status, its = self._rti.solve(
-                w, params, lbx, ubx, self._lbg, self._ubg, lam_x, lam_g)
+                w, params, lbx, ubx, self._lbg, self._ubg)
             qp_iterations += max(its, 0)
             if not ok or not np.all(np.isfinite(w_new)):
                 w, lam_x, lam_g, success, status, iterations = self._nlp_solve(
