@@ -371,13 +371,12 @@ def test_solver_prints_nothing(capfd):
     assert captured.out == "" and captured.err == ""
 
 
-
 def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     """The real-time mode in closed loop (Scenario 2, seed 1, in-process): it reaches the
     goal without collision, every warm step is one QP that HPIPM solved (no fallback to
     Ipopt), and the QPs are cheap: the loose exit from a large barrier (mu0 = 1e5,
     residuals 1e-4) needs 6 HPIPM iterations at the median on this run, where HPIPM's
-    tight defaults with mu0 = 100 needed ~21. Iteration counts, unlike times, are
+    tight defaults with mu0 = 100 needed 20. Iteration counts, unlike times, are
     deterministic for the same inputs."""
     from dataclasses import replace
 

@@ -599,9 +599,10 @@ class NmpcPlanner:
             # and with the loose exit a large mu0 (the fake bounds at +-inf = 1e4 put the
             # complementarity at that scale) lets HPIPM centre in a few steps. Measured on
             # scenario 2, 20 seeds (benchmarks/planner_speed.py): 21 -> 6 QP iterations
-            # (median), 5.0 / 10.9 -> 2.1 / 4.6 ms per step (median / p99), same energy,
-            # no QP fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone
-            # ran into the 50-iteration limit (p90 25 ms).
+            # (median), 5.0 / 10.9 -> 2.1 / 4.6 ms per step (median / p99; later runs of
+            # the same code spread to 3.2 / 9.1 with the VM's load), same energy, no QP
+            # fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone ran
+            # into the 50-iteration limit (p90 25 ms).
             self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50, "mu0": 1e5,
                                                   "res_g_max": 1e-4, "res_b_max": 1e-4,
                                                   "res_d_max": 1e-4, "res_m_max": 1e-4,

@@ -77,8 +77,9 @@ class RtiStep:
     [x0 u0 x1 u1 ... xN] / [gap_k, con_k] layout that HPIPM's structure detection reads).
 
     The QP's data, its bounds around w and the HPIPM solve are one CasADi function
-    (``step``), called once per step: measured, ~0.25 ms (~12 %) less per step than
-    evaluating qp_data and calling the QP solver separately from Python. CasADi's HPIPM
+    (``step``), called once per step: paired on the same QPs of scenario 2, 1.77 against
+    2.03 ms per step (median) for evaluating qp_data and calling the QP solver
+    separately from Python, with identical iterates. CasADi's HPIPM
     interface ignores a dual start (and the primal start with HPIPM's warm_start off),
     so the step takes none.
     """
@@ -96,7 +97,8 @@ class RtiStep:
         lbx, ubx = ca.MX.sym("lbx", self.n), ca.MX.sym("ubx", self.n)
         lbg, ubg = ca.MX.sym("lbg", n_g), ca.MX.sym("ubg", n_g)
         H, grad, g, J = qp_data(w, p)
-        # Bounds on the step dw; infinite ones become +-inf (HPIPM's own infinity).
+        # Bounds on the step dw, clipped to +-inf (the finite number HPIPM gets for an
+        # infinite bound).
         qp = self.qp(h=H, g=grad, a=J, lbx=ca.fmax(lbx - w, -inf), ubx=ca.fmin(ubx - w, inf),
                      lba=ca.fmax(lbg - g, -inf), uba=ca.fmin(ubg - g, inf))
         self.step = ca.Function("nmpc_rti_step", [w, p, lbx, ubx, lbg, ubg],
