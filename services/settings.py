@@ -233,8 +233,8 @@ class PlannerSettings:
     acceptable_iterations: int = _f(3, "Ipopt 'acceptable_iter': a solve also ends after this "
                                        "many consecutive iterates below the acceptable "
                                        "tolerance 1e-2; 1 stops at the first (measured on "
-                                       "scenario 2, 20 seeds: median 6.3 -> 5.3 ms but p99 "
-                                       "27 -> 40 ms, +0.4 % energy)",
+                                       "scenario 2, 20 seeds, two runs: median 6.3 -> "
+                                       "4.7-5.3 ms but p99 27 -> 36-40 ms, +0.4 % energy)",
                                     lo=0, hi=1000)
     warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",

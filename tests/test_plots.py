@@ -6,9 +6,8 @@ the vectorised LOS/CNR map is checked against the channel model's scalar functio
 
 from __future__ import annotations
 
-import os
-
 import math
+import os
 import shutil
 from pathlib import Path
 
