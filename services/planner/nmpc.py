@@ -286,14 +286,13 @@ class NmpcPlanner:
 
     # ------------------------------------------------------------------ solver calls
     def _nlp_solve(self, solver, x0, lam_x0, lam_g0, lbx, ubx, params):
-        result = solver(x0=x0, lam_x0=lam_x0, lam_g0=lam_g0, lbx=lbx, ubx=ubx,
-                        lbg=self._lbg, ubg=self._ubg, p=params)
+        result = solver.call(x0=x0, lam_x0=lam_x0, lam_g0=lam_g0, lbx=lbx, ubx=ubx,
+                             lbg=self._lbg, ubg=self._ubg, p=params)
         stats = solver.stats()
         success = bool(stats.get("success", False))
         status = str(stats.get("return_status", "unknown"))
         iterations = int(stats.get("iter_count", -1))
-        return (np.asarray(result["x"]).ravel(), np.asarray(result["lam_x"]).ravel(),
-                np.asarray(result["lam_g"]).ravel(), success, status, iterations)
+        return result["x"], result["lam_x"], result["lam_g"], success, status, iterations
 
     def _rti_solve(self, x0, lam_x0, lam_g0, lbx, ubx, params):
         """planner.rti_iterations Gauss-Newton SQP steps (HPIPM) from the shifted guess.
@@ -575,8 +574,10 @@ class NmpcPlanner:
             nlp_input = solvers.compiled_library_from_source("nmpc_nlp", nlp_src)
         else:
             nlp_input = nlp
-        self._solver_cold = ca.nlpsol("nmpc_cold", "ipopt", nlp_input, ipopt_base)
-        self._solver_warm = ca.nlpsol("nmpc_warm", "ipopt", nlp_input, ipopt_warm)
+        self._solver_cold = solvers.BufferedCall(ca.nlpsol("nmpc_cold", "ipopt", nlp_input,
+                                                           ipopt_base))
+        self._solver_warm = solvers.BufferedCall(ca.nlpsol("nmpc_warm", "ipopt", nlp_input,
+                                                           ipopt_warm))
         if self.solver_kind == "sqp_rti":
             # Gauss-Newton Hessian: the quadratic cost exactly, delta P_T through its convex
             # outer exp(r_j) (r_j = R_j ln2 / B - gamma_dB,j ln10/10: J' e^r J >= 0), no

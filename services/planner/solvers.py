@@ -7,6 +7,8 @@
   construction only, never inside a timed step.
 - ``RtiStep``: one Gauss-Newton SQP step of the stage-structured NLP with the OCP-structured
   QP solver HPIPM (real-time iteration).
+- ``BufferedCall``: a CasADi Function evaluated through its zero-copy buffer, which is how
+  the planner calls its solvers in a timed step.
 
 The cache directory is ``$MMWAVE_COSIM_CACHE`` if set, else ``~/.cache/mmwave-cosim/jit``
 (outside the repository).
@@ -69,6 +71,48 @@ def compiled_library_from_source(prefix: str, source: str) -> str:
     return str(lib)
 
 
+class BufferedCall:
+    """A CasADi Function called through ``Function.buffer()``: numpy arrays in and out, no
+    conversion.
+
+    Why not ``f(x0=..., ...)``: CasADi's Python binding converts every numpy argument
+    element by element into a DM and builds a DM for every output. Measured here on
+    vectors of the planner's sizes (6 inputs of 150-800 entries, 3 outputs): 0.27 ms per
+    call for the inputs and another 0.1 ms for the outputs, against 3 us through the
+    buffer. Replayed on the warm Ipopt solves of scenario 2 (seed 1, 250 calls), the
+    median solve fell from 6.8 to 6.1 ms with identical iterates.
+
+    ``call(**inputs)`` takes every input by name (missing ones keep their last value) and
+    returns the outputs by name, as fresh arrays (the buffer's own are reused next call).
+    ``stats()`` is the statistics of the buffer's evaluation (a solver's return status,
+    iterations).
+    """
+
+    def __init__(self, f: ca.Function):
+        self.function = f
+        for i in range(f.n_in()):
+            assert f.sparsity_in(i).is_dense(), f"{f.name()}: input {f.name_in(i)} is sparse"
+        for i in range(f.n_out()):
+            assert f.sparsity_out(i).is_dense(), f"{f.name()}: output {f.name_out(i)} is sparse"
+        self._buffer, self._evaluate = f.buffer()
+        self._inputs = {f.name_in(i): np.zeros(f.nnz_in(i)) for i in range(f.n_in())}
+        self._outputs = {f.name_out(i): np.zeros(f.nnz_out(i)) for i in range(f.n_out())}
+        # The buffer keeps raw pointers: these arrays live as long as self.
+        for i, array in enumerate(self._inputs.values()):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs.values()):
+            self._buffer.set_res(i, memoryview(array))
+
+    def call(self, **inputs) -> dict[str, np.ndarray]:
+        for name, value in inputs.items():
+            self._inputs[name][:] = value
+        self._evaluate()
+        return {name: array.copy() for name, array in self._outputs.items()}
+
+    def stats(self) -> dict:
+        return self._buffer.stats()
+
+
 class RtiStep:
     """One Gauss-Newton SQP step: min_dw 1/2 dw' H dw + grad' dw s.t. linearised rows.
 
@@ -101,12 +145,14 @@ class RtiStep:
         # infinite bound).
         qp = self.qp(h=H, g=grad, a=J, lbx=ca.fmax(lbx - w, -inf), ubx=ca.fmin(ubx - w, inf),
                      lba=ca.fmax(lbg - g, -inf), uba=ca.fmin(ubg - g, inf))
-        self.step = ca.Function("nmpc_rti_step", [w, p, lbx, ubx, lbg, ubg],
-                                [w + qp["x"], qp["lam_x"], qp["lam_a"]])
+        self.step = BufferedCall(ca.Function(
+            "nmpc_rti_step", [w, p, lbx, ubx, lbg, ubg], [w + qp["x"], qp["lam_x"], qp["lam_a"]],
+            ["w", "p", "lbx", "ubx", "lbg", "ubg"], ["w_next", "lam_x", "lam_g"]))
 
     def solve(self, w, p, lbx, ubx, lbg, ubg):
         """The step from w: returns (w + dw, lam_x, lam_g, success, status, qp_iterations)."""
-        w_new, lam_x, lam_g = (np.asarray(v).ravel() for v in self.step(w, p, lbx, ubx, lbg, ubg))
+        out = self.step.call(w=w, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        w_new, lam_x, lam_g = out["w_next"], out["lam_x"], out["lam_g"]
         # The function's statistics are its QP solver's (the only solver inside).
         stats = self.step.stats()
         success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
