@@ -184,6 +184,29 @@ def test_prediction_model_sees_the_shadow(shadow_plans):
     assert los == pytest.approx(85 - 25 * math.log10(d))  # MODEL.md CNR decision
 
 
+def test_real_time_mode_predicts_shadows_with_its_extra_margin():
+    """solver = 'sqp_rti' widens every blocking disc by rti_extra_blocking_margin_m: at a
+    point whose line of sight passes the person between the two predicted edges, the
+    converged mode predicts mostly LOS and the real-time mode mostly NLOS; with the extra
+    margin at 0 both predict the same."""
+    r_o = SHADOW_OBSTACLE["radius_m"]
+    cx, cy = SHADOW_OBSTACLE["position"]
+    xs = np.linspace(5.7, 7.5, 4001)
+    # Distance from the person's centre to the segment base station (0, 0) -> (x, 5).
+    dist = np.abs(cx * 5.0 - cy * xs) / np.hypot(xs, 5.0)
+
+    def cnr(solver, **planner):
+        sc = make_scenario(solver=solver, **{f"planner__{k}": v for k, v in planner.items()})
+        pl = sc.planner
+        between = r_o + pl.blocking_margin_m + 0.5 * pl.rti_extra_blocking_margin_m
+        x = float(xs[np.argmin(np.abs(dist - between))])
+        return NmpcPlanner(sc).expected_cnr_dB(observation(sc, x, 5.0, 0.0, v=0.8), x, 5.0)
+
+    assert cnr("ipopt") > cnr("sqp_rti") + 10.0
+    assert cnr("sqp_rti", rti_extra_blocking_margin_m=0.0) == pytest.approx(
+        cnr("ipopt", rti_extra_blocking_margin_m=0.0), abs=1e-9)
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_fixed_rate_methods_send_psi_even_inside_a_shadow(mode):
     for method in ("comm_baseline", "motion_baseline"):

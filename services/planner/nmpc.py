@@ -29,8 +29,9 @@ Channel prediction (Sec. IV-B, MODEL.md)
     gamma_dB,j = gamma_dB^NLOS + V_j (gamma_dB^LOS - gamma_dB^NLOS),   (blend in dB)
     V_j = prod_o (1 - sigma(k_los (r_o + m - dist(c_o,j, segment[p_BS, p_j]))))
     with sigma the logistic function, k_los = planner.los_sharpness_per_m, r_o the
-    obstacle's radius and m = planner.blocking_margin_m. Obstacles are predicted at
-    constant velocity: c_o,j = c_o + v_o j dt.
+    obstacle's radius and m = planner.blocking_margin_m (plus
+    planner.rti_extra_blocking_margin_m in solver 'sqp_rti', below). Obstacles are
+    predicted at constant velocity: c_o,j = c_o + v_o j dt.
     P_T,j = (2^(R_j/B) - 1) ln(5 p_BER) / (-1.5 gamma_j)                     [W]
     R_max_P(gamma) = B log2(1 + (-1.5 gamma P_max) / ln(5 p_BER))
 
@@ -105,6 +106,10 @@ Solver modes (planner.solver; services/planner/solvers.py)
   Full steps, no line search. Measured: a lower iteration limit does not pay (with the
   earlier mu0 = 100 and tight tolerances, a limit of 15 truncated HPIPM's steps and
   derailed the plan: 36 fallbacks and +40 % energy over 20 seeds of scenario 2).
+  The real-time mode predicts shadows with a wider margin (planner.
+  rti_extra_blocking_margin_m on top of blocking_margin_m): with the same margin as
+  'ipopt' its Gauss-Newton steps, which track the first converged plan, meet the shadows'
+  edges at higher rates, and it exceeds P_max in NLOS about twice as often (README, "Speed").
 - planner.jit: the solver's functions as C, compiled once per problem with gcc at
   construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
@@ -621,7 +626,9 @@ class NmpcPlanner:
     def _parameters(self, obs: Observation) -> np.ndarray:
         parts = [self._initial_state(obs), self._previous_input(obs),
                  self.reference_positions(obs.t_s).ravel(), self._goal]
-        margin = self.scenario.planner.blocking_margin_m
+        pl = self.scenario.planner
+        margin = pl.blocking_margin_m + (pl.rti_extra_blocking_margin_m
+                                         if self.solver_kind == "sqp_rti" else 0.0)
         obstacles = sorted(obs.obstacles, key=lambda o: (
             (o.x_m - obs.pose.x_m) ** 2 + (o.y_m - obs.pose.y_m) ** 2, o.id))
         # The NLP has one slot per scenario obstacle: keep the nearest, fill the rest
