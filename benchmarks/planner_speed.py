@@ -11,7 +11,8 @@ every mode) is excluded, the statistics pool the warm steps of all seeds. Iterat
 Ipopt iterations (ipopt) or HPIPM iterations summed over the SQP steps (sqp_rti). With --jit
 the functions are compiled (once per problem, cached; the build is before the loop and is
 not timed). Next to the times: failures (fallback commands), for sqp_rti the steps whose QP
-failed and that Ipopt solved instead (QP->NLP, included in the times), mean total energy, collisions,
+HPIPM solved only on its retry from a smaller barrier (retry) and those it did not solve, which
+Ipopt solved instead (QP->NLP; both included in the times), mean total energy, collisions,
 power violations (steps above P_max), lost data and NLOS transmissions, summed or averaged
 over the seeds, and the ratio of the median to the paper's PANOC times (34 ms at N = 30,
 55 ms at N = 40). The machine's load average is printed: on a shared 2-core VM the
@@ -44,7 +45,9 @@ def run(path: str, mode: str, horizon: int, seed: int, method: str, jit: bool,
     result, solve_ms, iterations, statuses = closed_loop_with_solver_stats(path, sets)
     s = result.summary
     return {"ms": solve_ms[1:], "it": iterations[1:], "failures": s["planner_failures"],
-            # real-time iteration: steps whose QP failed and were solved by Ipopt instead
+            # real-time iteration: steps whose QP needed HPIPM's retry, and steps whose QP
+            # failed and were solved by Ipopt instead
+            "retries": sum(st == "rti_retry" for st in statuses[1:]),
             "fallbacks": sum(st.startswith("rti_qp_failed") for st in statuses[1:]),
             "energy": s["total_energy_J"], "collisions": s["collisions"],
             "power_viol": s["power_violations"], "lost": s["lost_Mb"],
@@ -71,7 +74,7 @@ def main() -> None:
           f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)")
     print("solve time per step [ms] over the warm steps of all seeds; energy etc. per run")
     header = (f"{'mode':8s} {'N':>3s} | {'median':>6s} {'p90':>6s} {'p99':>6s} {'max':>6s} | "
-              f"{'it med':>6s} {'it p99':>6s} {'fail':>4s} {'QP->NLP':>7s} | {'E mean [J]':>10s} {'E sd':>6s} "
+              f"{'it med':>6s} {'it p99':>6s} {'fail':>4s} {'retry':>5s} {'QP->NLP':>7s} | {'E mean [J]':>10s} {'E sd':>6s} "
               f"{'coll':>4s} {'P viol':>6s} {'lost Mb':>7s} {'NLOS tx':>7s} {'goal':>5s} | "
               f"{'paper/median':>12s}")
     print(header)
@@ -88,7 +91,7 @@ def main() -> None:
             print(f"{mode:8s} {horizon:3d} | {np.median(ms):6.2f} {np.percentile(ms, 90):6.2f} "
                   f"{np.percentile(ms, 99):6.2f} {ms.max():6.1f} | {np.median(its):6.0f} "
                   f"{np.percentile(its, 99):6.0f} {sum(r['failures'] for r in runs):4d} "
-                  f"{sum(r['fallbacks'] for r in runs):7d} | "
+                  f"{sum(r['retries'] for r in runs):5d} {sum(r['fallbacks'] for r in runs):7d} | "
                   f"{energy.mean():10.2f} {energy.std():6.2f} "
                   f"{sum(r['collisions'] for r in runs):4d} "
                   f"{sum(r['power_viol'] for r in runs):6d} "

@@ -242,7 +242,8 @@ class PlannerSettings:
     solver: str = _f("ipopt", "NMPC solver: 'ipopt' (converged interior point, exact Hessian, "
                               "primal-dual warm start) or 'sqp_rti' (real-time iteration: "
                               "rti_iterations Gauss-Newton SQP steps with the QP solver HPIPM "
-                              "per step, after a converged Ipopt first step; a failed QP is "
+                              "per step, after a converged Ipopt first step; a QP that HPIPM "
+                              "does not finish is retried from a smaller barrier, then "
                               "replaced by a warm Ipopt solve in the same step)",
                      choices=("ipopt", "sqp_rti"))
     jit: bool = _f(False, "compile the solver's functions to C (gcc), once per problem, cached "
@@ -254,7 +255,7 @@ class PlannerSettings:
     rti_extra_blocking_margin_m: float = _f(
         0.07, "added to blocking_margin_m in solver = 'sqp_rti': its Gauss-Newton steps track "
               "the plan and meet shadow edges at higher rates than a converged solve (S2, 60 "
-              "seeds: 0 gives 2.1x the power violations of 'ipopt', 0.07 gives 0.8x at +1.8 % "
+              "seeds: 0 gives 2.1x the power violations of 'ipopt', 0.07 gives 0.9x at +1.7 % "
               "energy); 0 compares the two solvers on the same model",
         lo=0.0, hi=2.0)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "

@@ -414,3 +414,22 @@ def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     assert len(warm) > 100
     assert all(m["status"] == "rti" for m in warm), {m["status"] for m in warm}
     assert np.median([m["iterations"] for m in warm]) <= 10
+
+
+def test_a_qp_that_hpipm_cannot_finish_is_retried_before_ipopt(scenario2):
+    """Scenario 2, seed 8, real-time mode: at step 9 HPIPM does not finish the QP from
+    mu0 = 1e5 within its 50 iterations (nor in 300). The step retries it from mu0 = 1e4,
+    which finishes it in a few more, instead of a warm Ipopt solve (80-100 iterations and
+    50-100 ms from this warm start)."""
+    from dataclasses import replace
+
+    from orchestrator.inprocess import run_inprocess
+    from services import protocol as p
+
+    sc = replace(scenario2, seed=8, max_duration_s=1.2,
+                 planner=replace(scenario2.planner, solver="sqp_rti"))
+    stats = {m["step"]: m for topic, m in run_inprocess(sc).messages
+             if topic == p.PLANNER_STATS}
+    assert stats[9]["status"] == "rti_retry"
+    assert 50 < stats[9]["iterations"] <= 50 + 25
+    assert all(m["status"] == "rti" for k, m in stats.items() if 0 < k != 9)

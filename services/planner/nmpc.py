@@ -101,7 +101,8 @@ Solver modes (planner.solver; services/planner/solvers.py)
   the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
   curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 1e5 and residual
-  tolerances 1e-4 (a loose QP for one SQP step), at most 50 iterations. A failed QP is
+  tolerances 1e-4 (a loose QP for one SQP step), at most 50 iterations. A QP that does
+  not finish is retried from mu0 = 1e4 (status 'rti_retry'); if that fails too, it is
   replaced by a warm Ipopt solve in the same step (status 'rti_qp_failed:ipopt:...').
   Full steps, no line search. Measured: a lower iteration limit does not pay (with the
   earlier mu0 = 100 and tight tolerances, a limit of 15 truncated HPIPM's steps and
@@ -302,22 +303,29 @@ class NmpcPlanner:
     def _rti_solve(self, x0, lam_x0, lam_g0, lbx, ubx, params):
         """planner.rti_iterations Gauss-Newton SQP steps (HPIPM) from the shifted guess.
 
-        A failed QP (or non-finite step) falls back to a warm-started Ipopt solve from the
-        same guess within the same step, so the plan stays a converged one.
+        A QP that HPIPM does not finish is retried from a smaller barrier (status
+        'rti_retry'); if that fails too, the step is a warm-started Ipopt solve from the
+        same guess (status 'rti_qp_failed:ipopt:...'), so the plan stays a converged one.
         """
         w, lam_x, lam_g = x0, lam_x0, lam_g0
         qp_iterations = 0
+        status = "rti"
         for _ in range(self.scenario.planner.rti_iterations):
-            w_new, lam_x, lam_g, ok, status, its = self._rti.solve(
-                w, params, lbx, ubx, self._lbg, self._ubg)
-            qp_iterations += max(its, 0)
-            if not ok or not np.all(np.isfinite(w_new)):
+            for attempt, rti in enumerate(self._rti_attempts):
+                w_new, lam_x, lam_g, ok, _qp_status, its = rti.solve(
+                    w, params, lbx, ubx, self._lbg, self._ubg)
+                qp_iterations += max(its, 0)
+                ok = ok and bool(np.all(np.isfinite(w_new)))
+                if ok:
+                    status = "rti_retry" if attempt > 0 else status
+                    break
+            if not ok:
                 w, lam_x, lam_g, success, status, iterations = self._nlp_solve(
                     self._solver_warm, x0, lam_x0, lam_g0, lbx, ubx, params)
                 return (w, lam_x, lam_g, success, f"rti_qp_failed:ipopt:{status}",
                         qp_iterations + iterations)
             w = np.clip(w_new, lbx, ubx)
-        return w, lam_x, lam_g, True, "rti", qp_iterations
+        return w, lam_x, lam_g, True, status, qp_iterations
 
     def _trajectory(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inputs u_0..u_{N-1} (N x nu) and states z_1..z_N (N x 4) of a decision vector.
@@ -609,10 +617,17 @@ class NmpcPlanner:
             # the same code spread to 3.2 / 9.1 with the VM's load), same energy, no QP
             # fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone ran
             # into the 50-iteration limit (p90 25 ms).
-            self._rti = solvers.RtiStep(qp_data, {"mode": "speed", "iter_max": 50, "mu0": 1e5,
-                                                  "res_g_max": 1e-4, "res_b_max": 1e-4,
-                                                  "res_d_max": 1e-4, "res_m_max": 1e-4,
-                                                  "warm_start": False}, inf=1e4)
+            hpipm = {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
+                     "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
+                     "warm_start": False}
+            # A QP that HPIPM cannot finish from mu0 = 1e5 is retried from mu0 = 1e4 before
+            # the step falls back to Ipopt. Measured on scenario 2, seeds 1-20: 6 QPs (all
+            # within the first 16 steps) hit the iteration limit, and even 300 iterations
+            # did not finish them; from mu0 = 1e4 the one replayed took 18 iterations
+            # (3 ms), where the Ipopt fallback took 57-108 ms (80-100 iterations: the
+            # warm start that the QP failed from is a poor one).
+            self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
+                                  solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
 
 
     # ------------------------------------------------------------------ numeric inputs
