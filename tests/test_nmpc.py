@@ -396,11 +396,11 @@ def test_solver_prints_nothing(capfd):
 
 def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     """The real-time mode in closed loop (Scenario 2, seed 1, in-process): it reaches the
-    goal without collision, every warm step is one QP that HPIPM solved (no fallback to
-    Ipopt), and the QPs are cheap: the loose exit from a large barrier (mu0 = 1e5,
-    residuals 1e-4) needs 6 HPIPM iterations at the median on this run, where HPIPM's
-    tight defaults with mu0 = 100 needed 20. Iteration counts, unlike times, are
-    deterministic for the same inputs."""
+    goal without collision, every warm step is one QP that HPIPM solved at the first
+    attempt (no retry, no fallback to Ipopt), and the QPs are cheap: the loose exit from a
+    large barrier (mu0 = 1e5, 1e-4) in the absolute formulation needs 6 HPIPM iterations
+    at the median on this run, where HPIPM's tight defaults with mu0 = 100 needed 20.
+    Iteration counts, unlike times, are deterministic for the same inputs."""
     from dataclasses import replace
 
     from orchestrator.inprocess import run_inprocess
@@ -416,20 +416,29 @@ def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     assert np.median([m["iterations"] for m in warm]) <= 10
 
 
-def test_a_qp_that_hpipm_cannot_finish_is_retried_before_ipopt(scenario2):
-    """Scenario 2, seed 8, real-time mode: at step 9 HPIPM does not finish the QP from
-    mu0 = 1e5 within its 50 iterations (nor in 300). The step retries it from mu0 = 1e4,
-    which finishes it in a few more, instead of a warm Ipopt solve (80-100 iterations and
-    50-100 ms from this warm start)."""
-    from dataclasses import replace
+def test_a_qp_that_hpipm_does_not_finish_is_retried_then_solved_by_ipopt():
+    """Real-time mode: a QP that the first HPIPM set-up does not finish (here: one that
+    may take a single iteration) is retried with the second (mu0 = 1e4), and if that
+    fails too the step is a warm Ipopt solve; the statuses say which."""
+    sc = make_scenario(solver="sqp_rti")
+    planner = NmpcPlanner(sc)
+    first, retry = planner._rti_attempts
+    one_iteration = solvers.RtiStep(first.qp_data, {**first.hpipm_opts, "iter_max": 1},
+                                    inf=first.inf)
+    obs = observation(sc, 2.6, 5.0, 0.0, v=0.8)
+    obs, out = warm_step(planner, obs)
+    assert out.status == "rti"
 
-    from orchestrator.inprocess import run_inprocess
-    from services import protocol as p
+    planner._rti_attempts = (one_iteration, retry)
+    obs = next_observation(sc, obs, out)
+    out = planner.make_step(obs)
+    assert out.success and out.status == "rti_retry"
+    assert out.iterations > 1                       # 1 of the first attempt + the retry's
+    assert_plan_admissible(planner, out, obs)
 
-    sc = replace(scenario2, seed=8, max_duration_s=1.2,
-                 planner=replace(scenario2.planner, solver="sqp_rti"))
-    stats = {m["step"]: m for topic, m in run_inprocess(sc).messages
-             if topic == p.PLANNER_STATS}
-    assert stats[9]["status"] == "rti_retry"
-    assert 50 < stats[9]["iterations"] <= 50 + 25
-    assert all(m["status"] == "rti" for k, m in stats.items() if 0 < k != 9)
+    planner._rti_attempts = (one_iteration, one_iteration)
+    obs = next_observation(sc, obs, out)
+    out = planner.make_step(obs)
+    assert out.status.startswith("rti_qp_failed:ipopt:")
+    assert out.success
+    assert_plan_admissible(planner, out, obs)

@@ -100,8 +100,8 @@ Solver modes (planner.solver; services/planner/solvers.py)
   shifted previous solution, each one QP solved by HPIPM (OCP structure detected from
   the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
-  curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode with mu0 = 1e5 and residual
-  tolerances 1e-4 (a loose QP for one SQP step), at most 50 iterations. A QP that does
+  curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode, absolute formulation, with
+  mu0 = 1e5 and an exit at 1e-4 (a loose QP for one SQP step), at most 50 iterations. A QP that does
   not finish is retried from mu0 = 1e4 (status 'rti_retry'); if that fails too, it is
   replaced by a warm Ipopt solve in the same step (status 'rti_qp_failed:ipopt:...').
   Full steps, no line search. Measured: a lower iteration limit does not pay (with the
@@ -617,15 +617,26 @@ class NmpcPlanner:
             # the same code spread to 3.2 / 9.1 with the VM's load), same energy, no QP
             # fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone ran
             # into the 50-iteration limit (p90 25 ms).
+            # abs_form: HPIPM's absolute formulation (its 'speed_abs' mode has it), which
+            # solves for the next iterate instead of the step and checks only the
+            # complementarity at exit, with the residual limits above otherwise unused.
+            # Measured on scenario 2, seeds 1-60 (benchmarks/planner_speed.py): QP
+            # iterations 6-7 -> 5 (median), 22 -> 18 (p99), median / p99 step 1.7-2.0 /
+            # 4.2-6.1 -> 1.1-1.35 / 2.8-3.5 ms, no QP left unfinished (6 before, below),
+            # 52 -> 45 power violations, 150.5 -> 150.4 J. Replayed on 250 QPs, u_0 agrees
+            # with a tight solve to 1.3e-3 (median; the step form: 8e-5), inside what the
+            # NLP tolerance allows anyway. ('speed_abs' itself, with its 1e-8 exit, needed
+            # 1.5x the time.)
             hpipm = {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
                      "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
-                     "warm_start": False}
-            # A QP that HPIPM cannot finish from mu0 = 1e5 is retried from mu0 = 1e4 before
-            # the step falls back to Ipopt. Measured on scenario 2, seeds 1-20: 6 QPs (all
-            # within the first 16 steps) hit the iteration limit, and even 300 iterations
-            # did not finish them; from mu0 = 1e4 the one replayed took 18 iterations
-            # (3 ms), where the Ipopt fallback took 57-108 ms (80-100 iterations: the
-            # warm start that the QP failed from is a poor one).
+                     "warm_start": False, "abs_form": 1}
+            # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
+            # back to Ipopt. Measured in the step form (before abs_form) on scenario 2,
+            # seeds 1-20: 6 QPs (all within the first 16 steps) hit the iteration limit,
+            # and even 300 iterations did not finish them; from mu0 = 1e4 the one replayed
+            # took 18 iterations (3 ms), where the Ipopt fallback took 57-108 ms (80-100
+            # iterations: the warm start that the QP failed from is a poor one). With
+            # abs_form no QP of seeds 1-60 needs it; it stays as the cheaper safety net.
             self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
                                   solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
 

@@ -129,6 +129,8 @@ class RtiStep:
     """
 
     def __init__(self, qp_data: ca.Function, hpipm_opts: dict, inf: float):
+        # Kept so that a variant (other HPIPM options) can be built from the same QP.
+        self.qp_data, self.hpipm_opts, self.inf = qp_data, dict(hpipm_opts), inf
         h_sp = qp_data.sparsity_out(0)
         a_sp = qp_data.sparsity_out(3)
         opts = {"hpipm": hpipm_opts, "inf": inf, "error_on_fail": False, "print_problem": False,
