@@ -575,6 +575,15 @@ class NmpcPlanner:
             "ipopt.warm_start_slack_bound_push": 1e-6,
             "ipopt.warm_start_slack_bound_frac": 1e-6,
             "ipopt.warm_start_mult_bound_push": 1e-6,
+            # A floor under the adaptive barrier. From a warm start the complementarity is
+            # tiny, so the adaptive update picks mu ~ 1e-7 and below at once; where the
+            # shifted plan's active set is wrong (the buffer plan's hard steps), the
+            # iterates then crawl along their bounds (steps of 1e-3..1e-1). With mu >=
+            # 1e-5 (a tenth of the tolerance, so the exit is unchanged) they keep off the
+            # bounds. Measured on scenario 2, 20 seeds: iterations 3 -> 2 (median), 16 ->
+            # 13 (p99), the same energy (148.29 -> 148.30 J) and power violations (20);
+            # 1e-6 did as well, 3e-5 and 1e-4 needed 3 and 4 iterations at the median.
+            "ipopt.mu_min": 1e-5,
         })
         if jit:
             # The oracle's derivative functions (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g,
