@@ -579,11 +579,13 @@ class NmpcPlanner:
             # tiny, so the adaptive update picks mu ~ 1e-7 and below at once; where the
             # shifted plan's active set is wrong (the buffer plan's hard steps), the
             # iterates then crawl along their bounds (steps of 1e-3..1e-1). With mu >=
-            # 1e-5 (a tenth of the tolerance, so the exit is unchanged) they keep off the
-            # bounds. Measured on scenario 2, 20 seeds: iterations 3 -> 2 (median), 16 ->
-            # 13 (p99), the same energy (148.29 -> 148.30 J) and power violations (20);
-            # 1e-6 did as well, 3e-5 and 1e-4 needed 3 and 4 iterations at the median.
-            "ipopt.mu_min": 1e-5,
+            # 1e-6 they keep off the bounds. Measured on scenario 2, 20 seeds: iterations
+            # 3 -> 2 (median), 16 -> 13 (p99), the same energy (148.29 -> 148.30 J) and
+            # power violations (20). The price is a bias at bounds whose multiplier is
+            # tiny: the buffer limit at the end of a run, where one more Mb costs almost
+            # nothing to send, is kept ~10 Mb off (final buffer ~688 instead of ~696 Mb).
+            # 1e-5 was as fast but kept ~40 Mb off; 1e-7 needed 3 / 15 iterations.
+            "ipopt.mu_min": 1e-6,
         })
         if jit:
             # The oracle's derivative functions (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g,
