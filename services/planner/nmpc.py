@@ -575,17 +575,12 @@ class NmpcPlanner:
             "ipopt.warm_start_slack_bound_push": 1e-6,
             "ipopt.warm_start_slack_bound_frac": 1e-6,
             "ipopt.warm_start_mult_bound_push": 1e-6,
-            # A floor under the adaptive barrier. From a warm start the complementarity is
-            # tiny, so the adaptive update picks mu ~ 1e-7 and below at once; where the
-            # shifted plan's active set is wrong (the buffer plan's hard steps), the
-            # iterates then crawl along their bounds (steps of 1e-3..1e-1). With mu >=
-            # 1e-6 they keep off the bounds. Measured on scenario 2, 20 seeds: iterations
-            # 3 -> 2 (median), 16 -> 13 (p99), the same energy (148.29 -> 148.30 J) and
-            # power violations (20). The price is a bias at bounds whose multiplier is
-            # tiny: the buffer limit at the end of a run, where one more Mb costs almost
-            # nothing to send, is kept ~10 Mb off (final buffer ~688 instead of ~696 Mb).
-            # 1e-5 was as fast but kept ~40 Mb off; 1e-7 needed 3 / 15 iterations.
-            "ipopt.mu_min": 1e-6,
+            # No floor under the adaptive barrier (Ipopt's mu_min stays 1e-11). A floor of
+            # 1e-6 cut the iterations on scenario 2 (20 seeds: 3 -> 2 at the median,
+            # 16 -> 13 at p99; median solve 5.4 -> 4.3 ms) at the same energy, but at
+            # psi = 1000 Mbps it led 12 of 20 seeds to worse paths (NLOS transmit steps
+            # 21.8 -> 28.2 on average, median total energy +8 %, mean +41 %), and it kept
+            # weakly active bounds off (the final buffer ~10 Mb below its limit).
         })
         if jit:
             # The oracle's derivative functions (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g,
