@@ -255,7 +255,7 @@ class PlannerSettings:
     rti_extra_blocking_margin_m: float = _f(
         0.07, "added to blocking_margin_m in solver = 'sqp_rti': its Gauss-Newton steps track "
               "the plan and meet shadow edges at higher rates than a converged solve (S2, 60 "
-              "seeds: 0 gives 2.1x the power violations of 'ipopt', 0.07 gives 0.9x at +1.7 % "
+              "seeds: 0 gives 2.1x the power violations of 'ipopt', 0.07 gives 0.75x at +1.6 % "
               "energy); 0 compares the two solvers on the same model",
         lo=0.0, hi=2.0)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
