@@ -74,7 +74,8 @@ def main() -> None:
           f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)")
     print("solve time per step [ms] over the warm steps of all seeds; energy etc. per run")
     header = (f"{'mode':8s} {'N':>3s} | {'median':>6s} {'p90':>6s} {'p99':>6s} {'max':>6s} | "
-              f"{'it med':>6s} {'it p99':>6s} {'fail':>4s} {'retry':>5s} {'QP->NLP':>7s} | {'E mean [J]':>10s} {'E sd':>6s} "
+              f"{'it med':>6s} {'it p99':>6s} {'fail':>4s} {'retry':>5s} {'QP->NLP':>7s} | "
+              f"{'E mean [J]':>10s} {'E sd':>6s} "
               f"{'coll':>4s} {'P viol':>6s} {'lost Mb':>7s} {'NLOS tx':>7s} {'goal':>5s} | "
               f"{'paper/median':>12s}")
     print(header)

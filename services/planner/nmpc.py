@@ -91,7 +91,8 @@ Numerics (NOTES-solvers.md, and measured on scenarios 1 and 2 in closed loop)
   the rate limits and input bounds are variable bounds, not constraint rows.
 - fatrop is not offered: CasADi 3.8's fatrop interface passes no dual start (only x and
   u) and rebuilds the solver on every call, so it cannot be warm-started the way the
-  speed depends on (measured here: 7 iterations median, 18 mean, against Ipopt's 2 / 5).
+  speed depends on (measured on scenario 2, seed 1, with mu_init = 1e-3 and bound pushes of
+  1e-6: 6-7 iterations at the median but 61-65 at p99, against Ipopt's 3 / 17).
 
 Solver modes (planner.solver; services/planner/solvers.py)
 - 'ipopt' (default): the converged interior-point solve above.
@@ -101,9 +102,10 @@ Solver modes (planner.solver; services/planner/solvers.py)
   the layout). Gauss-Newton Hessian: the quadratic costs exactly, delta P_T through its
   convex outer function (P_T ~ c exp(R ln2/B - gamma_dB ln10/10)), no constraint
   curvature, 1e-6 on the diagonal. HPIPM in 'speed' mode, absolute formulation, with
-  mu0 = 1e5 and an exit at 1e-4 (a loose QP for one SQP step), at most 50 iterations. A QP that does
-  not finish is retried from mu0 = 1e4 (status 'rti_retry'); if that fails too, it is
-  replaced by a warm Ipopt solve in the same step (status 'rti_qp_failed:ipopt:...').
+  mu0 = 1e5 and an exit at 1e-4 (a loose QP for one SQP step), at most 50 iterations.
+  A QP that does not finish is retried from mu0 = 1e4 (status 'rti_retry'); if that
+  fails too, it is replaced by a warm Ipopt solve in the same step (status
+  'rti_qp_failed:ipopt:...').
   Full steps, no line search. Measured: a lower iteration limit does not pay (with the
   earlier mu0 = 100 and tight tolerances, a limit of 15 truncated HPIPM's steps and
   derailed the plan: 36 fallbacks and +40 % energy over 20 seeds of scenario 2).
