@@ -317,8 +317,7 @@ class NmpcPlanner:
                 w_new, lam_x, lam_g, ok, _qp_status, its = rti.solve(
                     w, params, lbx, ubx, self._lbg, self._ubg)
                 qp_iterations += max(its, 0)
-                ok = ok and bool(np.all(np.isfinite(w_new)))
-                if ok:
+                if ok:                       # RtiStep.solve: HPIPM's success and a finite step
                     status = "rti_retry" if attempt > 0 else status
                     break
             if not ok:

@@ -135,17 +135,16 @@ class RtiStep:
         a_sp = qp_data.sparsity_out(3)
         opts = {"hpipm": hpipm_opts, "inf": inf, "error_on_fail": False, "print_problem": False,
                 "print_time": False, "verbose": False}
-        self.qp = ca.conic("nmpc_rti_qp", "hpipm", {"h": h_sp, "a": a_sp}, opts)
-        self.n = h_sp.size1()
-        n_g = a_sp.size1()
-        w = ca.MX.sym("w", self.n)
+        conic = ca.conic("nmpc_rti_qp", "hpipm", {"h": h_sp, "a": a_sp}, opts)
+        n, n_g = h_sp.size1(), a_sp.size1()
+        w = ca.MX.sym("w", n)
         p = ca.MX.sym("p", qp_data.sparsity_in(1).size1())
-        lbx, ubx = ca.MX.sym("lbx", self.n), ca.MX.sym("ubx", self.n)
+        lbx, ubx = ca.MX.sym("lbx", n), ca.MX.sym("ubx", n)
         lbg, ubg = ca.MX.sym("lbg", n_g), ca.MX.sym("ubg", n_g)
         H, grad, g, J = qp_data(w, p)
         # Bounds on the step dw, clipped to +-inf (the finite number HPIPM gets for an
         # infinite bound).
-        qp = self.qp(h=H, g=grad, a=J, lbx=ca.fmax(lbx - w, -inf), ubx=ca.fmin(ubx - w, inf),
+        qp = conic(h=H, g=grad, a=J, lbx=ca.fmax(lbx - w, -inf), ubx=ca.fmin(ubx - w, inf),
                      lba=ca.fmax(lbg - g, -inf), uba=ca.fmin(ubg - g, inf))
         self.step = BufferedCall(ca.Function(
             "nmpc_rti_step", [w, p, lbx, ubx, lbg, ubg], [w + qp["x"], qp["lam_x"], qp["lam_a"]],
