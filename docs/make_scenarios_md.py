@@ -22,12 +22,12 @@ A file with an unknown key, a wrong type or an out-of-range value is refused bef
 anything starts: exit code 2 and one message naming the file, the key, the value and what
 is allowed.
 
-Defaults are the paper's values (see `../shared/MODEL.md` in the project's shared
-material). Units are in the key names. `scenarios/scenario1.toml` and
+Defaults are the paper's values; [model.md](model.md) gives every equation and
+parameter with its paper reference. Units are in the key names. `scenarios/scenario1.toml` and
 `scenarios/scenario2.toml` write every model parameter out.
 
 ## Interpretation decisions recorded here
-- CNR in the dB domain against the noise power in dBm (MODEL.md decision).
+- CNR in the dB domain against the noise power in dBm (docs/model.md, "Interpretation decisions").
 - Obstacle noise is process noise: p_{k+1} = p_k + v dt + w_k (deviations accumulate).
 - The previous rate at step 0 is psi (a 0 start overfills the buffer at psi = 1000 Mbps).
 - The mission ends at the first state within `robot.goal_tolerance_m` of the goal, or

@@ -6,7 +6,7 @@ Energies and counts are over the applied steps 0..K-1 (see services/world/energy
 the energy model); buffer, clearance and collision figures are over the states 0..K.
 
 ``drain_energy_J``: nothing in the NMPC cost rewards an empty buffer, so a method can
-look cheap by arriving full (MODEL.md pitfalls). This is the energy to send the final
+look cheap by arriving full (docs/model.md, "Energy"). This is the energy to send the final
 buffer at the hardware rate in the channel expected at the final position (expected gain,
 no fading, with the final step's LOS state), sensors off.
 """

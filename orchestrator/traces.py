@@ -303,7 +303,7 @@ def add_trace_commands(subparsers) -> argparse.ArgumentParser:
                     "all samples\n(or --los-level-dBm), then one sample per --step-s window "
                     "by --resample.\n\n"
                     "example (IMMERSE, CC-BY 4.0; sample interval assumed 1 ms):\n"
-                    "  cosim trace import ../shared/traces/immerse/"
+                    "  cosim trace import data/immerse/"
                     "pedestrian_track1_run0_UE_A_5G_prx_rsrp.csv \\\n"
                     "      --format series --sample-interval-s 0.001 "
                     "--out traces/immerse_pedestrian_run0.csv")

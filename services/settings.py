@@ -9,7 +9,7 @@ Every field carries its unit in its name and a one-line doc in its metadata; the
 documentation of the file format (docs/scenarios.md) lists the same keys, and a test
 checks that the two agree.
 
-Defaults are the paper's values (../shared/MODEL.md); where MODEL.md records an
+Defaults are the paper's values (docs/model.md); where docs/model.md records an
 interpretation decision, the doc string says so.
 """
 
@@ -102,7 +102,7 @@ class BaseStationSettings:
 class ObstacleSettings:
     """A circle moving linearly, with Gaussian white noise added to its position each step.
 
-    Decision (MODEL.md leaves the form open): the noise is process noise, p_{k+1} = p_k +
+    Decision (the paper leaves the form open; docs/model.md): the noise is process noise, p_{k+1} = p_k +
     v dt + w_k with w_k ~ N(0, noise_std_m^2 I), so deviations from the nominal line
     accumulate, as for a person who drifts.
     """
@@ -115,7 +115,7 @@ class ObstacleSettings:
 
 @dataclass(frozen=True, kw_only=True)
 class ChannelSettings:
-    """28 GHz link: slope-intercept path loss, Rician fading, MQAM power (MODEL.md).
+    """28 GHz link: slope-intercept path loss, Rician fading, MQAM power (docs/model.md).
 
     ``kind = "trace"`` replaces the modelled link by a measured one (docs/traces.md,
     services/channel/trace.py); the power model (bandwidth, noise, p_ber, p_max, limits)
@@ -154,7 +154,7 @@ class ChannelSettings:
                                      "'clip': send at most R_max_P(gamma)",
                            choices=("report", "clip"))
     bandwidth_MHz: float = _f(100.0, "bandwidth B", lo=0.001, hi=1e5, lo_open=True)
-    noise_dBm: float = _f(-85.0, "receiver noise power sigma^2 (CNR decision of MODEL.md)",
+    noise_dBm: float = _f(-85.0, "receiver noise power sigma^2 (CNR decision of docs/model.md)",
                           lo=-200.0, hi=100.0)
     p_ber: float = _f(1e-6, "target bit error rate of the MQAM power model",
                       lo=1e-15, hi=0.19)
@@ -179,7 +179,7 @@ class ChannelSettings:
 
 @dataclass(frozen=True, kw_only=True)
 class PlannerSettings:
-    """NMPC of Sec. IV-A with the paper's weights (MODEL.md)."""
+    """NMPC of Sec. IV-A with the paper's weights (docs/model.md)."""
     method: str = _f("proposed", "'proposed' (R free), 'motion_baseline' (no communication "
                                  "terms, R = psi), 'comm_baseline' (full NMPC, R = psi)",
                      choices=("proposed", "motion_baseline", "comm_baseline"))
@@ -227,7 +227,7 @@ class PlannerSettings:
     max_iterations: int = _f(100, "iteration limit of a warm-started solve (every step but "
                                   "the first); at the limit the planner falls back to its "
                                   "previous plan", lo=1, hi=10000)
-    solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (NOTES-solvers: 1e-4 "
+    solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (1e-4 "
                                        "with the warm start gives ~3 iterations per step)",
                                  lo=1e-12, hi=1.0, lo_open=True)
     acceptable_iterations: int = _f(3, "Ipopt 'acceptable_iter': a solve also ends after this "

@@ -40,7 +40,7 @@ class Observation:
     """What the planner and the safety filter know at step k (from world/state_k).
 
     ``last_command`` is the command the world applied during step k-1 (for the rate
-    limits); at k = 0 it is v = omega = 0 and R = psi (MODEL.md: starting with R_prev = 0
+    limits); at k = 0 it is v = omega = 0 and R = psi (docs/model.md: starting with R_prev = 0
     overfills the buffer at psi = 1000 Mbps by itself).
     """
     step: int

@@ -101,3 +101,15 @@ def no_leftover_processes():
         except ProcessLookupError:
             pass
     assert not left, f"processes left behind: {names}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """No test skips itself into green: a skip (a parameter set that came out empty, a
+    missing file, pytest.skip) is reported as a failure, in CI and everywhere else."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.outcome = "failed"
+        report.longrepr = f"{item.nodeid} skipped itself ({reason}); this suite allows no skips"

@@ -1,4 +1,4 @@
-"""Channel model against MODEL.md's hand-computed sanity values."""
+"""Channel model against docs/model.md's hand-computed sanity values."""
 
 import math
 

@@ -181,7 +181,7 @@ def test_prediction_model_sees_the_shadow(shadow_plans):
     d = math.hypot(3.0, 5.0)
     los = ch.los_C_dB - 10 * ch.los_eta * math.log10(d) - ch.noise_dBm
     assert planner.expected_cnr_dB(obs, 3.0, 5.0) == pytest.approx(los, abs=0.1)
-    assert los == pytest.approx(85 - 25 * math.log10(d))  # MODEL.md CNR decision
+    assert los == pytest.approx(85 - 25 * math.log10(d))  # docs/model.md CNR decision
 
 
 def test_real_time_mode_predicts_shadows_with_its_extra_margin():

@@ -87,7 +87,7 @@ def test_expected_cnr_matches_channel_model():
     want = [cnr_dB(path_gain_dB(math.hypot(x, y), bool(l), ch), 0.0, ch)
             for x, y, l in zip(xs, ys, los)]
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
-    # MODEL.md sanity values (no fading): d = 5 m LOS 67.5 dB, NLOS 19.7 dB.
+    # docs/model.md sanity values (no fading): d = 5 m LOS 67.5 dB, NLOS 19.7 dB.
     np.testing.assert_allclose(plots.expected_cnr_dB(np.array([3.0, 3.0]), np.array([4.0, 4.0]),
                                                      np.array([True, False]), (0.0, 0.0), ch),
                                [67.53, 19.74], atol=0.01)

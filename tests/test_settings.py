@@ -79,7 +79,7 @@ def test_every_key_is_documented():
 
 
 def test_scenario_files_set_every_model_parameter():
-    """Every MODEL.md parameter is written in the paper's scenario files (not only defaulted)."""
+    """Every docs/model.md parameter is written in the paper's scenario files (not only defaulted)."""
     import tomllib
     for name in ("scenario1.toml", "scenario2.toml"):
         data = tomllib.loads((SCENARIOS / name).read_text())

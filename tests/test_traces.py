@@ -1,6 +1,6 @@
 """Measured-channel traces: file format, the trace channel, import, export and replay.
 
-The IMMERSE files are real measurements (CC-BY 4.0, ../shared/traces/immerse/README.md);
+The IMMERSE files are real measurements (CC-BY 4.0, data/immerse/README.md);
 the tests read them in place and write every generated trace under tmp_path.
 """
 
@@ -29,7 +29,7 @@ from services.types import Obstacle, Pose
 from tests.conftest import SHORT_TOML
 
 REPO = Path(__file__).resolve().parents[1]
-IMMERSE = REPO.parent / "shared" / "traces" / "immerse"
+IMMERSE = REPO / "data" / "immerse"
 PEDESTRIAN_PRX = sorted(IMMERSE.glob("pedestrian_track1_run*_UE_A_5G_prx_rsrp.csv"))
 REPLAYED = (p.WORLD_STATE, p.PLANNER_COMMAND, p.SAFETY_COMMAND, p.CHANNEL_TX)
 

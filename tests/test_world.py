@@ -21,7 +21,7 @@ def _scenario(**buffer):
 def test_unicycle_step():
     world = WorldCore(_scenario())
     s0 = world.initial_state()
-    assert s0.last_command == Command(0.0, 0.0, 500.0)  # R_prev = psi (MODEL.md)
+    assert s0.last_command == Command(0.0, 0.0, 500.0)  # R_prev = psi (docs/model.md)
     s1 = world.advance(s0, Command(1.0, 0.5, 0.0), 500.0)
     assert (s1.pose.x_m, s1.pose.y_m, s1.pose.theta_rad) == pytest.approx((1.1, 2.0, 0.05))
     s2 = world.advance(s1, Command(1.0, 0.0, 0.0), 500.0)
@@ -64,5 +64,5 @@ def test_motion_energy_hand_computed():
     rolling = 2 * 0.082 * 9 * 9.81
     expected = (90 + rolling) * dt + (0.162 * 0.5 * 5 + rolling) * dt + rolling * 0.185 * 0.5 * dt
     assert e == pytest.approx(expected)
-    # 11 m straight at 1 m/s: ~160 J of rolling (MODEL.md) plus m v a dt = 9 J to start.
+    # 11 m straight at 1 m/s: ~160 J of rolling (docs/model.md) plus m v a dt = 9 J to start.
     assert motion_energy_J([1.0] * 110, [0.0] * 110, robot, dt) == pytest.approx(rolling * 11 + 9.0)

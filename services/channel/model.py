@@ -1,11 +1,11 @@
-"""The emulated 28 GHz link (paper Sec. II-B, V-A; ../shared/MODEL.md "Channel").
+"""The emulated 28 GHz link (paper Sec. II-B, V-A; docs/model.md "Channel").
 
 Equations, in the paper's symbols:
 
     d        = max(|p - p_BS|, d_min)
     H_PL,dB  = C_PL - 10 eta log10(d)                        (LOS or NLOS parameters)
     |h|^2    , h = sqrt(K/(K+1)) e^{j phi} + sqrt(1/(K+1)) CN(0, 1),   E|h|^2 = 1
-    gamma_dB = H_PL,dB + 10 log10|h|^2 - sigma^2_dBm         (MODEL.md decision: dB domain)
+    gamma_dB = H_PL,dB + 10 log10|h|^2 - sigma^2_dBm         (docs/model.md decision: dB domain)
     P_T(R)   = (2^{R/B} - 1) ln(5 p_BER) / (-1.5 gamma)                               [W]
     R^P_max  = B log2(1 + (-1.5 gamma P_max) / ln(5 p_BER))
 

@@ -23,9 +23,9 @@ Problem solved at step k (paper's symbols; j indexes the prediction, z_0 = z_k)
     l_z,j = (p_j - p_j^ref)' Q (p_j - p_j^ref),     l_z,N with Q_N
     l_g,j = (p_j - p_f)' Q_g (p_j - p_f),           l_g,N with Q_g,N      (p = [x, y])
 
-Channel prediction (Sec. IV-B, MODEL.md)
+Channel prediction (Sec. IV-B, docs/model.md)
     E[H]_dB = C_PL - 10 eta log10(d),  d = max(|p_j - p_BS|, d_min)   (fading averages to 1)
-    gamma_dB = H_dB - sigma2_dBm                       (MODEL.md CNR decision)
+    gamma_dB = H_dB - sigma2_dBm                       (docs/model.md CNR decision)
     gamma_dB,j = gamma_dB^NLOS + V_j (gamma_dB^LOS - gamma_dB^NLOS),   (blend in dB)
     V_j = prod_o (1 - sigma(k_los (r_o + m - dist(c_o,j, segment[p_BS, p_j]))))
     with sigma the logistic function, k_los = planner.los_sharpness_per_m, r_o the
@@ -43,7 +43,7 @@ Methods (Sec. V)
     motion_baseline: R_j = psi fixed; no communication cost and no communication or
                      buffer constraints (the channel is not even evaluated).
 
-Interpretation decisions (besides MODEL.md's)
+Interpretation decisions (besides those of docs/model.md)
 - The plan keeps the buffer m_L = planner.buffer_margin_Mb below L_max: rates under the
   deadband are sent as 0, which leaves a little more in the real buffer than planned.
 - Reference path: the straight segment start -> goal, time-indexed from the mission start:
@@ -68,7 +68,7 @@ Interpretation decisions (besides MODEL.md's)
 - Obstacle slots: one per scenario obstacle; observed obstacles beyond that number are
   dropped farthest first, missing ones are switched off (active flag 0).
 
-Numerics (NOTES-solvers.md, and measured on scenarios 1 and 2 in closed loop)
+Numerics (measured on scenarios 1 and 2 in closed loop)
 - Scaled units inside the NLP: R in Gbps, buffer in Mb, power in W, slacks in the units of
   their constraint (Gbps, Mb, m^2). Ipopt's own gradient-based scaling is off: with the
   slack penalties it divided the objective by ~100 and the motion terms fell below the

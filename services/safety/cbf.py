@@ -2,7 +2,7 @@
 
 Equations first, in the paper's symbols.
 
-Model (decision, MODEL.md "CBF safety filter"). For the kinematic unicycle with inputs
+Model (decision, docs/model.md "Safety filter"). For the kinematic unicycle with inputs
 (v, omega) the barrier h has relative degree 1 in v and omega never appears, so the
 paper's second-order form h_2 = L_f h + alpha_1(h) needs a model whose inputs are
 accelerations. We use the unicycle extended with its speed as a state,

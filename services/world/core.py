@@ -47,7 +47,7 @@ class WorldCore:
             Obstacle(id=i, x_m=o.position[0], y_m=o.position[1], vx_mps=o.velocity[0],
                      vy_mps=o.velocity[1], radius_m=o.radius_m)
             for i, o in enumerate(sc.obstacles))
-        # MODEL.md: start with the previous rate equal to psi (a 0 start overfills the
+        # docs/model.md: start with the previous rate equal to psi (a 0 start overfills the
         # buffer by itself at psi = 1000 Mbps under the 1 Gb/s^2 rate limit).
         last = Command(v_mps=0.0, omega_radps=0.0, rate_Mbps=sc.buffer.psi_Mbps)
         return WorldState(step=0, t_s=0.0, pose=Pose(x, y, theta), buffer_Mb=sc.buffer.initial_Mb,

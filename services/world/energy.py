@@ -1,4 +1,4 @@
-"""Energy model of the paper (Sec. V-A; MODEL.md "Energy").
+"""Energy model of the paper (Sec. V-A; docs/model.md "Energy").
 
 Motion (Pioneer 3-DX), with a_k = (v_k - v_{k-1})/dt and beta_k = (omega_k - omega_{k-1})/dt:
 
