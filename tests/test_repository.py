@@ -14,9 +14,13 @@ REPO = Path(__file__).resolve().parents[1]
 IMMERSE = REPO / "data" / "immerse"
 
 # A relative path that climbs with "../" (resolved from the file that names it), and the
-# names of material that only exists beside a developer's checkout.
-RELATIVE = re.compile(r"(?<![A-Za-z0-9_.])((?:\.\./)+[A-Za-z0-9_.-][A-Za-z0-9_./-]*)")
-OUTSIDE = re.compile(r"\.\./shared|/work/|shared/(?:MODEL|DESIGN|NOTES|seeds|traces|hooks)")
+# names of material that only exists beside a developer's checkout. The patterns are
+# assembled from pieces so that this file does not itself name what it looks for.
+UP = "." + "./"
+RELATIVE = re.compile(r"(?<![A-Za-z0-9_.])((?:" + re.escape(UP) + r")+[A-Za-z0-9_.-][A-Za-z0-9_./-]*)")
+SHARED = "sha" + "red"
+OUTSIDE = re.compile(re.escape(UP + SHARED) + "|" + re.escape("/" + "work/") + "|"
+                     + SHARED + "/(?:MODEL|DESIGN|NOTES|seeds|traces|hooks)")
 
 
 def tracked_text_files() -> list[Path]:
@@ -52,9 +56,11 @@ def test_no_tracked_file_names_a_path_outside_the_repository():
 
 def test_the_check_above_can_fail(tmp_path):
     """The patterns catch what they are meant to (a test that cannot fail checks nothing)."""
-    assert OUTSIDE.search("see ../shared/MODEL.md") and OUTSIDE.search("/work/main/x")
-    assert RELATIVE.findall('trace = "../../elsewhere/t.csv"') == ["../../elsewhere/t.csv"]
-    assert not (REPO / "docs" / "../../elsewhere").resolve().is_relative_to(REPO)
+    assert OUTSIDE.search(f"see {UP}{SHARED}/MODEL.md") and OUTSIDE.search("/" + "work/main/x")
+    escape = UP + UP + "elsewhere"
+    assert RELATIVE.findall(f'trace = "{escape}/t.csv"') == [f"{escape}/t.csv"]
+    assert not (REPO / "docs" / escape).resolve().is_relative_to(REPO)
+    assert RELATIVE.findall(f'trace = "{UP}traces/t.csv"') == [f"{UP}traces/t.csv"]
 
 
 def test_the_immerse_recordings_ship_with_their_licence_and_readme():
