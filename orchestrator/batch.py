@@ -19,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -75,6 +77,21 @@ class RunSpec:
     labels: dict = field(default_factory=dict, hash=False, compare=False)
 
 
+def _finished_summary(summary_path: Path, key: str) -> dict | None:
+    """The summary of a run that finished with this run key, else None."""
+    try:
+        done = json.loads(summary_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return done if done.get("run_key") == key and done.get("status") == "ok" else None
+
+
+def finished_on_disk(spec: RunSpec, version: str) -> dict | None:
+    """The summary a finished run of ``spec`` left in its directory, else None."""
+    _scenario, resolved = load_scenario(spec.scenario_path, spec.overrides)
+    return _finished_summary(Path(spec.out_dir) / "summary.json", run_key(resolved, version))
+
+
 def run_one(spec: RunSpec, version: str) -> dict:
     """Run (or reuse) one run; returns its summary with labels, run_key and status.
 
@@ -85,13 +102,9 @@ def run_one(spec: RunSpec, version: str) -> dict:
     key = run_key(resolved, version)
     out = Path(spec.out_dir)
     summary_path = out / "summary.json"
-    if summary_path.exists():
-        try:
-            done = json.loads(summary_path.read_text())
-            if done.get("run_key") == key and done.get("status") == "ok":
-                return {**done, "reused": True}
-        except (OSError, json.JSONDecodeError):
-            pass
+    done = _finished_summary(summary_path, key)
+    if done is not None:
+        return {**done, "reused": True}
     text = Path(spec.scenario_path).read_text(encoding="utf-8")
     started = time.monotonic()
     base = {**spec.labels, "run_key": key, "code_version": version, "out_dir": str(out),
@@ -112,26 +125,117 @@ def run_one(spec: RunSpec, version: str) -> dict:
     return {**summary, "reused": False}
 
 
+class BatchInterrupted(Exception):
+    """SIGINT or SIGTERM stopped a batch. ``finished``: the results of the runs that had
+    ended (their summary.json is written, so running the batch again reuses them)."""
+
+    def __init__(self, signal_name: str, finished: list[dict], total: int):
+        super().__init__(f"interrupted by {signal_name}")
+        self.signal_name, self.finished, self.total = signal_name, finished, total
+
+
+class _StopOnSignal:
+    """In the main thread: SIGINT/SIGTERM raise _Signal where the batch waits."""
+
+    class Signal(BaseException):
+        pass
+
+    def __enter__(self):
+        self.previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._raise)
+        return self
+
+    def _raise(self, signum, _frame):
+        # Further signals while the workers are being stopped must not interrupt that.
+        for sig in self.previous:
+            signal.signal(sig, signal.SIG_IGN)
+        raise self.Signal(signal.Signals(signum).name)
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def _worker_init() -> None:
+    """A pool worker leads its own process group: a terminal's Ctrl-C reaches only the
+    parent, which then stops each worker (and the services it started) with SIGTERM; the
+    worker's run closes its trace on that (orchestrator/lockstep.py)."""
+    os.setpgrp()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
+def _stop_workers(pool: ProcessPoolExecutor, grace_s: float = 15.0) -> None:
+    """SIGTERM to every worker (a run in progress closes its trace and services; an idle
+    worker ends), no new work, wait for them, then clear their process groups."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())   # no public handle
+    for proc in procs:
+        if proc.is_alive():
+            os.kill(proc.pid, signal.SIGTERM)
+    # A worker whose run was already closing finishes it, then takes the exit sentinel.
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        proc.join(max(0.0, deadline - time.monotonic()))
+    for proc in procs:
+        # The group holds the worker's services; they leave by themselves when their
+        # orchestrator is gone, this makes sure of it (and of a worker that hung).
+        try:
+            os.killpg(proc.pid, signal.SIGKILL if proc.is_alive() else signal.SIGTERM)
+        except (ProcessLookupError, PermissionError):
+            pass
+        proc.join(2.0)
+
+
 def execute(specs: Sequence[RunSpec], jobs: int | None = None, cluster: str | None = None,
             on_done: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run every spec; results in the order of ``specs``."""
+    """Run every spec; results in the order of ``specs``.
+
+    SIGINT/SIGTERM stop the batch: the runs in progress are ended cleanly (their traces
+    closed), no worker process is left, and BatchInterrupted carries the finished runs."""
     version = code_version()
     results: list[dict | None] = [None] * len(specs)
-    if cluster:
-        from dask.distributed import Client, as_completed
-        with Client(cluster) as client:
-            futures = {client.submit(run_one, spec, version, pure=False): i
-                       for i, spec in enumerate(specs)}
+
+    def finished(i: int, result: dict) -> None:
+        results[i] = result
+        if on_done:
+            on_done(result)
+
+    with _StopOnSignal():
+        try:
+            if cluster:
+                _execute_on_cluster(specs, version, cluster, finished)
+            else:
+                _execute_locally(specs, version, max(1, jobs or os.cpu_count() or 1), finished)
+        except _StopOnSignal.Signal as stop:
+            raise BatchInterrupted(str(stop), [r for r in results if r is not None],
+                                   len(specs)) from None
+    return results  # type: ignore[return-value]
+
+
+def _execute_on_cluster(specs, version, cluster, finished) -> None:
+    from dask.distributed import Client, as_completed
+    with Client(cluster) as client:
+        futures = {client.submit(run_one, spec, version, pure=False): i
+                   for i, spec in enumerate(specs)}
+        try:
             for fut in as_completed(futures):
-                results[futures[fut]] = fut.result()
-                if on_done:
-                    on_done(results[futures[fut]])
-        return results  # type: ignore[return-value]
-    jobs = max(1, jobs or os.cpu_count() or 1)
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+                finished(futures[fut], fut.result())
+        except _StopOnSignal.Signal:
+            client.cancel(list(futures))
+            raise
+
+
+def _execute_locally(specs, version, jobs, finished) -> None:
+    from orchestrator.lockstep import RunInterrupted
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
+    try:
         pending: dict[Future, int] = {}
         todo: Iterable[int] = iter(range(len(specs)))
-        # Submit lazily, at most `jobs` at a time, so that Ctrl-C leaves no queue behind.
+        # Submit lazily, at most `jobs` at a time, so that an interrupt leaves no queue behind.
         for i in todo:
             pending[pool.submit(run_one, specs[i], version)] = i
             if len(pending) >= jobs:
@@ -140,10 +244,22 @@ def execute(specs: Sequence[RunSpec], jobs: int | None = None, cluster: str | No
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 i = pending.pop(fut)
-                results[i] = fut.result()
-                if on_done:
-                    on_done(results[i])
+                try:
+                    result = fut.result()
+                except RunInterrupted:   # a worker was signalled directly: stop the batch too
+                    raise _StopOnSignal.Signal("SIGTERM (to a worker)") from None
+                finished(i, result)
                 nxt = next(todo, None)
                 if nxt is not None:
                     pending[pool.submit(run_one, specs[nxt], version)] = nxt
-    return results  # type: ignore[return-value]
+    except _StopOnSignal.Signal:
+        _stop_workers(pool)
+        # A run that was already closing completes; its result may never reach its future
+        # (the pool is broken by then), but its summary is on disk.
+        for i in pending.values():
+            done = finished_on_disk(specs[i], version)
+            if done is not None:
+                finished(i, {**done, "reused": False})
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

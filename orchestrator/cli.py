@@ -5,8 +5,8 @@
     cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
 
 Exit codes: 0 success, 1 the run failed (a service died or timed out), 2 bad input
-(scenario file, override), nothing written, 130 interrupted (SIGINT/SIGTERM; the trace is
-closed and readable).
+(scenario file, override, output path), nothing written, 130 interrupted (SIGINT/SIGTERM;
+the trace is closed and readable; a batch keeps every finished run and resumes from them).
 """
 
 from __future__ import annotations
@@ -14,12 +14,49 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
+from orchestrator.outputs import OutputError, check_output_dir, check_output_file
 from services import protocol as p
 from services.settings import ScenarioError
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        number = version("mmwave-cosim")
+    except PackageNotFoundError:   # run from a checkout that was not installed
+        number = "unknown (not installed)"
+    return f"cosim (mmwave-cosim) {number}, protocol version {p.PROTOCOL_VERSION}"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: need at least 1")
+    return value
+
+
+def _safe_start(scenario, args, source: str | None = None) -> None:
+    """An obstacle's safety disc on the start or the goal is refused (ScenarioError)."""
+    if not getattr(args, "allow_unsafe_start", False):
+        try:
+            scenario.check_safe_start()
+        except ScenarioError as exc:
+            raise exc.with_source(source or str(args.scenario)) from None
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments: exit 2 with one line (what is wrong, and where the help is)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
 def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> None:
@@ -37,6 +74,9 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
                         metavar="SECTION.KEY=VALUE",
                         help="override any scenario key (repeatable), e.g. --set safety.enabled=false "
                              "or --set obstacles.0.noise_std_m=0.05; see docs/scenarios.md")
+    parser.add_argument("--allow-unsafe-start", action="store_true",
+                        help="run even if an obstacle's safety disc (safety.r_safe_m) covers the "
+                             "start or the goal (refused by default: unsafe from step 0)")
     from orchestrator.traces import add_channel_trace_argument
     add_channel_trace_argument(parser)
 
@@ -48,7 +88,7 @@ def _batch_args(parser: argparse.ArgumentParser, default_methods: list[str]) -> 
     """The options every batch command (compare, sweep) shares."""
     parser.add_argument("--methods", nargs="+", default=default_methods, choices=METHODS,
                         help=f"methods to run (default: {' '.join(default_methods)})")
-    parser.add_argument("--jobs", type=int, default=None,
+    parser.add_argument("--jobs", type=_positive_int, default=None,
                         help="runs in parallel (default: number of cores)")
 
 
@@ -72,9 +112,12 @@ def cmd_run(args) -> int:
         if args.realtime:
             overrides.append(("orchestrator.realtime", True))
         scenario, _resolved = load_scenario(args.scenario, overrides)
+        _safe_start(scenario, args)
         if args.run_id is not None:
             p.check_run_id(args.run_id)
-    except ScenarioError as exc:
+        out = check_output_dir(Path(args.out) if args.out else Path("runs") / (
+            f"{scenario.name}-{scenario.planner.method}-s{scenario.seed}"))
+    except (ScenarioError, OutputError) as exc:
         print(f"cosim run: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except p.ProtocolError as exc:
@@ -82,9 +125,8 @@ def cmd_run(args) -> int:
         return EXIT_BAD_INPUT
     from orchestrator import metrics
     from orchestrator.lockstep import Lockstep, RunError, RunInterrupted, format_progress
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"{scenario.name}-{scenario.planner.method}-s{scenario.seed}")
-    text = Path(args.scenario).read_text(encoding="utf-8")
+    from orchestrator.scenario import read_text
+    text = read_text(args.scenario)
     progress = None if args.quiet else format_progress(scenario)
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
@@ -111,22 +153,39 @@ def cmd_run(args) -> int:
 
 
 class _Progress:
-    """runs done / total with ETA (tqdm), reused runs counted as done."""
+    """Runs done / total: a tqdm bar with ETA on a terminal; elsewhere (CI logs, pipes) a
+    plain line at every tenth of the batch, so a log never fills with bar redraws."""
 
     def __init__(self, total: int, what: str):
-        from tqdm import tqdm
-        self.bar = tqdm(total=total, unit="run", desc=what, file=sys.stderr, dynamic_ncols=True,
-                        bar_format="{desc}: {n_fmt}/{total_fmt} runs |{bar}| {elapsed} elapsed, ETA {remaining}{postfix}")
-        self.failed = 0
+        self.total, self.what, self.done, self.failed = total, what, 0, 0
+        self.bar = None
+        self.started = time.monotonic()
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, unit="run", desc=what, file=sys.stderr, dynamic_ncols=True,
+                            bar_format="{desc}: {n_fmt}/{total_fmt} runs |{bar}| {elapsed} elapsed, "
+                                       "ETA {remaining}{postfix}")
+        else:
+            print(f"{what}: {total} runs", file=sys.stderr, flush=True)
 
     def __call__(self, result: dict) -> None:
+        self.done += 1
         if result.get("status") != "ok":
             self.failed += 1
-            self.bar.set_postfix_str(f"{self.failed} failed")
-        self.bar.update(1)
+        if self.bar is not None:
+            if self.failed:
+                self.bar.set_postfix_str(f"{self.failed} failed")
+            self.bar.update(1)
+            return
+        step = max(1, self.total // 10)
+        if self.done % step == 0 or self.done == self.total:
+            elapsed = time.monotonic() - self.started
+            print(f"{self.what}: {self.done}/{self.total} runs done ({self.failed} failed), "
+                  f"{elapsed:.0f} s elapsed", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _seeds(text: str) -> list[int]:
@@ -137,48 +196,66 @@ def _seeds(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _run_batch(command: str, specs, out: Path, progress: _Progress, **options) -> list[dict] | int:
+    """Execute a batch; an interrupt becomes one line and EXIT_INTERRUPTED."""
+    from orchestrator.batch import BatchInterrupted, execute
+    try:
+        return execute(specs, on_done=progress, **options)
+    except BatchInterrupted as exc:
+        progress.close()
+        ok = sum(1 for r in exc.finished if r.get("status") == "ok")
+        print(f"\ncosim {command}: {exc}: {ok} of {exc.total} runs finished, in {out / 'runs'}; "
+              f"the same command resumes from them (finished runs are reused)",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    finally:
+        progress.close()
+
+
 def cmd_compare(args) -> int:
     from orchestrator import compare, random_scenario
-    from orchestrator.batch import execute
-    from orchestrator.scenario import load_scenario
+    from orchestrator.scenario import build_scenario, load_scenario
     if (args.scenario is None) == (args.random_scenarios is None):
         print("cosim compare: give a SCENARIO file or --random-scenarios N (not both)", file=sys.stderr)
         return EXIT_BAD_INPUT
     seeds = args.seeds or (list(range(1, 21)) if args.scenario else None)
+    drawn: list[tuple[int, dict]] = []
     try:
         overrides = _overrides(args)
         if args.scenario:
             scenario, _ = load_scenario(args.scenario, overrides)
+            _safe_start(scenario, args)
             name, psi = scenario.name, scenario.buffer.psi_Mbps
-    except ScenarioError as exc:
+            out = Path(args.out) if args.out else Path("runs") / f"compare-{name}"
+        else:
+            n = args.random_scenarios
+            out = Path(args.out) if args.out else Path("runs") / f"compare-random-{n}"
+            for k in range(1, n + 1):   # every scenario validated before any file is written
+                data = random_scenario.draw(k)
+                scenario, _ = build_scenario(data, overrides, out / "scenarios", f"random scenario {k}")
+                _safe_start(scenario, args, f"random scenario {k}")
+                drawn.append((k, data))
+        check_output_dir(out)
+    except (ScenarioError, OutputError) as exc:
         print(f"cosim compare: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.scenario:
-        out = Path(args.out) if args.out else Path("runs") / f"compare-{name}"
         specs = compare.plan(args.scenario, seeds, out, methods=args.methods, extra=overrides)
         title_what = f"{name}: {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), psi = {psi:g} Mbps"
     else:
-        n = args.random_scenarios
         name = f"random family 1-{n}"
-        out = Path(args.out) if args.out else Path("runs") / f"compare-random-{n}"
         specs = []
-        for k in range(1, n + 1):
+        for k, data in drawn:
             path = out / "scenarios" / f"random-{k}.toml"
-            random_scenario.write(k, path)
-            try:
-                load_scenario(path, overrides)
-            except ScenarioError as exc:
-                print(f"cosim compare: {exc}", file=sys.stderr)
-                return EXIT_BAD_INPUT
+            random_scenario.write_data(k, data, path)
             specs += compare.plan(str(path), seeds or [k], out, methods=args.methods, extra=overrides,
                                   label=f"random-{k}")
         title_what = (f"{n} random scenarios (orchestrator/random_scenario.py), "
                       f"{'seeds ' + ','.join(map(str, seeds)) if seeds else 'one seed each'}")
-    progress = _Progress(len(specs), f"compare {name}")
-    try:
-        results = execute(specs, jobs=args.jobs, on_done=progress)
-    finally:
-        progress.close()
+    results = _run_batch("compare", specs, out, _Progress(len(specs), f"compare {name}"),
+                         jobs=args.jobs)
+    if isinstance(results, int):
+        return results
     agg = compare.aggregate(results, methods=args.methods)
     title = f"{title_what}; energies under 'report', lost data under 'clip'"
     print(compare.format_table(agg, title, methods=args.methods))
@@ -192,7 +269,12 @@ def cmd_compare(args) -> int:
 
 def cmd_scenario_random(args) -> int:
     from orchestrator import random_scenario
-    scenario = random_scenario.write(args.seed, Path(args.out))
+    try:
+        path = check_output_file(args.out, replace=args.force)
+    except OutputError as exc:
+        print(f"cosim scenario random: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    scenario = random_scenario.write(args.seed, path)
     print(f"wrote {args.out}: {scenario.name}, base station {list(scenario.base_station.position)}, "
           f"{len(scenario.obstacles)} obstacles, start {list(scenario.robot.start[:2])} -> goal "
           f"{list(scenario.robot.goal)}")
@@ -200,26 +282,26 @@ def cmd_scenario_random(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    import itertools
+
     from orchestrator import sweep
-    from orchestrator.batch import execute
     from orchestrator.scenario import load_scenario
     try:
         grid = [sweep.parse_grid(g) for g in args.grid]
         overrides = _overrides(args)
         # Validate every grid point before anything runs (exit 2, nothing written).
-        import itertools
         for combo in itertools.product(*(values for _, values in grid)):
             scenario, _ = load_scenario(args.scenario, [*overrides, *zip([k for k, _ in grid], combo)])
-    except ValueError as exc:  # ScenarioError is a ValueError
+            _safe_start(scenario, args)
+        out = check_output_dir(Path(args.out) if args.out else Path("runs") / f"sweep-{scenario.name}")
+    except ValueError as exc:  # ScenarioError and OutputError are ValueErrors
         print(f"cosim sweep: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = Path(args.out) if args.out else Path("runs") / f"sweep-{scenario.name}"
     specs = sweep.plan(args.scenario, grid, args.methods, args.seeds, out, extra=overrides)
-    progress = _Progress(len(specs), f"sweep {scenario.name}")
-    try:
-        results = execute(specs, jobs=args.jobs, cluster=args.cluster, on_done=progress)
-    finally:
-        progress.close()
+    results = _run_batch("sweep", specs, out, _Progress(len(specs), f"sweep {scenario.name}"),
+                         jobs=args.jobs, cluster=args.cluster)
+    if isinstance(results, int):
+        return results
     path = sweep.write_csv(out / "sweep.csv", [k for k, _ in grid], results)
     reused = sum(1 for r in results if r.get("reused"))
     failed = [r for r in results if r.get("status") != "ok"]
@@ -234,11 +316,15 @@ def cmd_sweep(args) -> int:
 def cmd_trace_recover(args) -> int:
     from orchestrator.recorder import recover
     src = Path(args.file)
-    if not src.is_file():
-        print(f"cosim trace recover: {src}: no such file", file=sys.stderr)
+    try:
+        if not src.is_file():
+            raise OutputError(f"{src}: no such file")
+        dst = check_output_file(Path(args.out) if args.out else src.with_suffix(".recovered.mcap"),
+                                replace=True)
+        counts = recover(src, dst)
+    except (OSError, ValueError) as exc:   # OutputError, not MCAP, unreadable
+        print(f"cosim trace recover: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    dst = Path(args.out) if args.out else src.with_suffix(".recovered.mcap")
-    counts = recover(src, dst)
     end = "the file ended cleanly" if counts["clean_end"] else f"stopped at a damaged tail ({counts['error']})"
     print(f"wrote {dst}: {counts['messages']} messages, {counts['metadata']} metadata records; {end}")
     return EXIT_OK
@@ -246,9 +332,13 @@ def cmd_trace_recover(args) -> int:
 
 def cmd_plot(args) -> int:
     from orchestrator.plots import plot_directory
+    directory = Path(args.directory)
     try:
-        paths = plot_directory(Path(args.directory), all_seeds=args.all_seeds, method=args.method,
-                               times_s=args.times)
+        if not directory.is_dir():
+            raise FileNotFoundError(f"{directory}: no such directory")
+        out = check_output_dir(Path(args.out) if args.out else directory / "figures")
+        paths = plot_directory(directory, all_seeds=args.all_seeds, method=args.method,
+                               times_s=args.times, out=out)
     except (FileNotFoundError, ValueError) as exc:
         print(f"cosim plot: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -263,10 +353,11 @@ def cmd_service(args, rest: list[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cosim",
         description="Multi-process co-simulator of a robot offloading data over a 28 GHz mmWave "
                     "link among moving obstacles (NMPC + CBF, lockstep over Zenoh, MCAP traces).")
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one scenario: four service processes, one trace",
@@ -304,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--seeds", type=_seeds, default=None,
                      help="e.g. 1-20 (default for a scenario file), 1,4,9; with --random-scenarios "
                           "the default is one run per scenario with its own seed")
-    cmp.add_argument("--random-scenarios", type=int, metavar="N",
+    cmp.add_argument("--random-scenarios", type=_positive_int, metavar="N",
                      help="instead of SCENARIO: compare over N scenarios drawn from the random family "
                           "(cosim scenario random --seed 1..N)")
     _batch_args(cmp, default_methods=list(METHODS))
@@ -335,7 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("directory", help="a run, compare or sweep directory")
     plot.add_argument("--all-seeds", action="store_true",
                       help="figures for every seed (default: the lowest seed per scenario)")
-    plot.add_argument("--method", default="proposed", help="method of the psi figure (default proposed)")
+    plot.add_argument("--method", default="proposed", choices=METHODS,
+                      help="method of the psi figure (default proposed)")
+    plot.add_argument("--out", help="directory for the PNG files (default DIR/figures)")
     plot.add_argument("--times", type=float, nargs="+", metavar="T_S",
                       help="snapshot times in seconds (default: spread over the runs)")
     plot.set_defaults(func=cmd_plot)
@@ -349,7 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
                                           "distribution is documented in orchestrator/random_scenario.py "
                                           "and docs/scenarios.md.")
     rnd.add_argument("--seed", type=int, required=True, help="family seed (also the scenario's seed)")
-    rnd.add_argument("--out", required=True, help="TOML file to write")
+    rnd.add_argument("--out", required=True, help="TOML file to write (refused if it exists)")
+    rnd.add_argument("--force", action="store_true", help="replace an existing --out file")
     rnd.set_defaults(func=cmd_scenario_random)
 
     from orchestrator.traces import add_trace_commands
@@ -361,13 +455,17 @@ def build_parser() -> argparse.ArgumentParser:
                     "summary section that readers refuse. This copies every intact schema, "
                     "channel, message and metadata record into a new, finished file.")
     rec.add_argument("file", metavar="FILE", help="the damaged .mcap")
-    rec.add_argument("--out", help="the recovered file (default FILE with .recovered.mcap)")
+    rec.add_argument("--out", help="the recovered file (default FILE with .recovered.mcap; "
+                                   "replaced if it exists)")
     rec.set_defaults(func=cmd_trace_recover)
 
     service = sub.add_parser("service", help="serve one component (started by `cosim run`)",
-                             add_help=False)
+                             add_help=False,
+                             description="Serve one component of a run over Zenoh: `cosim service "
+                                         "NAME --help` lists its options.")
     service.add_argument("name", choices=p.SERVICES)
     service.set_defaults(func=None)
+    parser.service_parser = service   # `cosim service --help` prints it (see main)
     return parser
 
 
@@ -375,6 +473,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     if argv[:1] == ["service"]:
+        if argv[1:2] in (["-h"], ["--help"]):
+            parser.service_parser.print_help()
+            return EXIT_OK
         args, rest = parser.parse_known_args(argv)
         return cmd_service(args, rest)
     args = parser.parse_args(argv)

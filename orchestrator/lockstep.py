@@ -21,6 +21,7 @@ whose liveliness token disappears, ends the run with an error naming it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -31,6 +32,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -65,17 +67,37 @@ class RunInterrupted(RunError):
 
 class _Interrupts:
     """SIGINT/SIGTERM: the first ends the run cleanly (RunInterrupted raised in the main
-    thread, so the finally-blocks close the trace and stop the services); a second one
-    forces the exit at once (SIGKILL to the services, exit code 130)."""
+    thread, so the finally-blocks close the trace and stop the services); a second SIGINT
+    (a user's second Ctrl-C) forces the exit at once (SIGKILL to the services, exit code
+    130). A second SIGTERM is ignored: the cleanup is bounded (a few seconds), and a
+    supervisor that wants it cut short sends SIGKILL. A signal that arrives while a run
+    that ended normally is closing lets it finish closing: the run is complete."""
 
     def __init__(self, run: "Lockstep"):
         self.run = run
         self.count = 0
+        self.deferred: str | None = None   # a signal that came while the trace was being written
         self.previous: dict = {}
+        run.interrupts = self
+
+    def raise_deferred(self) -> None:
+        if self.deferred and self.count == 0 and not self.run.closing:
+            self.count = 1   # a second Ctrl-C from here on forces the exit
+            step = self.run.current_step
+            raise RunInterrupted(f"interrupted by {self.deferred} at step {step}",
+                                 service="orchestrator", step=step, kind="interrupted")
 
     def _handle(self, signum, _frame):
+        if self.count == 0 and (self.run.closing or self.run.writing_trace):
+            # Raising inside the trace writer would leave a file no reader opens: a run
+            # that is writing raises when it is done (Lockstep._trace_section); a run that
+            # is closing is complete, and just finishes.
+            self.deferred = self.deferred or signal.Signals(signum).name
+            return
         self.count += 1
         if self.count > 1:
+            if signum != signal.SIGINT:
+                return
             for proc in self.run.procs.values():
                 if proc.poll() is None:
                     proc.kill()
@@ -140,6 +162,9 @@ class Lockstep:
         self.spawn_services = spawn_services
         self.zenoh_config_file = zenoh_config_file
         self.procs: dict[str, subprocess.Popen] = {}
+        self.closing = False   # set when the run starts closing its trace and services
+        self.writing_trace = False   # inside the MCAP writer (see _trace_section)
+        self.interrupts: _Interrupts | None = None
         self.rejected: dict[str, int] = {}
         self.current_step: int | None = None
         self._partial: dict[str, dict] = {}   # messages of the step in progress
@@ -219,9 +244,26 @@ class Lockstep:
                 proc.wait()
 
     # ------------------------------------------------------------------ the run
+    @contextlib.contextmanager
+    def _trace_section(self):
+        """Writing to the trace: SIGINT/SIGTERM wait until the writer is consistent."""
+        self.writing_trace = True
+        try:
+            yield
+        finally:
+            self.writing_trace = False
+        if self.interrupts is not None:
+            self.interrupts.raise_deferred()
+
     def run(self) -> RunResult:
-        with _Interrupts(self):
+        with _Interrupts(self), warnings.catch_warnings():
+            # A library's warning names the run it belongs to (a batch shares one stderr).
+            warnings.showwarning = self._show_warning
             return self._run()
+
+    def _show_warning(self, message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"cosim: warning: run {self.run_id} ({self.out_dir}): {category.__name__}: "
+              f"{message} ({filename}:{lineno})", file=sys.stderr, flush=True)
 
     def _run(self) -> RunResult:
         sc = self.scenario
@@ -251,9 +293,10 @@ class Lockstep:
                 history=True)
             orchestrator_token = session.liveliness().declare_token(
                 p.liveliness_key(self.run_id, "orchestrator"))
-            recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
-                                {"endpoint": endpoint, "command": " ".join(sys.argv)})
-            self._recorder = recorder
+            with self._trace_section():
+                recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
+                                    {"endpoint": endpoint, "command": " ".join(sys.argv)})
+                self._recorder = recorder
             if self.spawn_services:
                 self._start_services(endpoint)
             else:
@@ -266,16 +309,17 @@ class Lockstep:
                 self.current_step = step
                 produced = self._step(session, inbox, step)
                 record_started = time.perf_counter()
-                for topic in (*p.CYCLE_ORDER, p.ORCHESTRATOR_STATS):
-                    if topic in produced:   # real time: a late planner's messages come later
-                        recorder.write(topic, produced[topic])
-                        messages.append((topic, produced[topic]))
-                for topic, message, lateness_ms in self.late_messages:
-                    recorder.write(topic, message)
-                    messages.append((topic, message))
-                    self.lateness_ms.append(lateness_ms)
-                self.late_messages = []
-                recorder.flush()
+                with self._trace_section():
+                    for topic in (*p.CYCLE_ORDER, p.ORCHESTRATOR_STATS):
+                        if topic in produced:   # real time: a late planner's messages come later
+                            recorder.write(topic, produced[topic])
+                            messages.append((topic, produced[topic]))
+                    for topic, message, lateness_ms in self.late_messages:
+                        recorder.write(topic, message)
+                        messages.append((topic, message))
+                        self.lateness_ms.append(lateness_ms)
+                    self.late_messages = []
+                    recorder.flush()
                 self._last_record_ms = (time.perf_counter() - record_started) * 1e3
                 self._partial = {}
                 if self.progress:
@@ -287,6 +331,7 @@ class Lockstep:
             fault = exc
             raise
         finally:
+            self.closing = True
             if fault is not None:
                 self._record_fault(session, recorder, fault)
             self._stop_services(session)
@@ -414,7 +459,9 @@ class Lockstep:
                                service=culprit, step=step, kind="timeout")
             if warn_at is not None and now >= warn_at:
                 # The ladder: warn once, then fault at step_timeout_s.
-                print(f"\ncosim: warning: step {step}: still waiting for {', '.join(late)} after "
+                # Named by its run: in a batch, several runs share one stderr.
+                print(f"\ncosim: warning: run {self.run_id} ({self.out_dir}): step {step}: "
+                      f"still waiting for {', '.join(late)} after "
                       f"{orch.step_warn_s:g} s (fault at {orch.step_timeout_s:g} s)",
                       file=sys.stderr, flush=True)
                 warn_at = None

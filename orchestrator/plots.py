@@ -646,8 +646,9 @@ def figure_psi(group: Group, out: Path, method: str = "proposed",
 # ----------------------------------------------------------------------------- entry point
 
 def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "proposed",
-                   times_s: Sequence[float] | None = None) -> list[Path]:
-    """Write the figures of every trace below ``directory`` to ``directory/figures``.
+                   times_s: Sequence[float] | None = None, out: Path | None = None) -> list[Path]:
+    """Write the figures of every trace below ``directory`` to ``out`` (default
+    ``directory/figures``).
 
     Groups runs by scenario name and seed; draws the lowest seed of each scenario unless
     ``all_seeds``. ``method``: the method of the psi figure (Fig. 4). ``times_s``: the
@@ -672,7 +673,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
         for g in groups:
             lowest[g.name] = min(lowest.get(g.name, g.seed), g.seed)
         groups = [g for g in groups if g.seed == lowest[g.name]]
-    out = directory / "figures"
+    out = Path(out) if out is not None else directory / "figures"
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for g in groups:

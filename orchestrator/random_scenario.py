@@ -18,7 +18,7 @@ The distribution, for a family seed S (numpy PCG64 seeded with S):
   motion intersects the reference segment; otherwise redrawn).
 - Accepted only if the goal is in LOS (nominal obstacle motion) from the arrival time T to
   T + 5 s, so the mission can end with the link up, and no obstacle starts within 1 m of
-  the start.
+  the start or of the goal (a safety disc on either is refused by `cosim run`).
 - Radius 0.25 m, noise 0.01 m per step, the paper's buffer, channel and NMPC weights;
   horizon N = 30 (`planner.horizon`), max_duration_s 40 s.
 """
@@ -94,7 +94,7 @@ def draw(seed: int) -> dict:
                 ok = False
                 break
             o0 = (o_t[0] - vel[0] * t, o_t[1] - vel[1] * t)
-            if math.dist(o0, start) < 1.0:
+            if math.dist(o0, start) < 1.0 or math.dist(o0, goal) < 1.0:
                 ok = False
                 break
             obstacles.append({"position": [round(o0[0], 3), round(o0[1], 3)],
@@ -152,7 +152,11 @@ def to_toml(data: dict, header: str = "") -> str:
 
 
 def write(seed: int, path: Path) -> Scenario:
-    data = draw(seed)
+    return write_data(seed, draw(seed), path)
+
+
+def write_data(seed: int, data: dict, path: Path) -> Scenario:
+    """Write the scenario ``draw(seed)`` returned as TOML to ``path``."""
     scenario = Scenario.from_dict(data)   # the family only produces valid scenarios
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(to_toml(data, f"Random scenario, family seed {seed}: `cosim scenario random "

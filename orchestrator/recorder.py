@@ -199,9 +199,16 @@ def recover(src: str | Path, dst: str | Path) -> dict:
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
+    from mcap.writer import MCAP0_MAGIC
+
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise ValueError("write the recovered trace to another file")
+    with open(src, "rb") as f:
+        head = f.read(len(MCAP0_MAGIC))
+    if head != MCAP0_MAGIC:   # checked before dst is created: nothing to recover from
+        raise ValueError(f"{src}: not an MCAP file (it does not start with the MCAP magic "
+                         "bytes); nothing written")
     counts = {"messages": 0, "metadata": 0, "clean_end": True, "error": ""}
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}

@@ -34,6 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
+from orchestrator.outputs import OutputError, check_output_file
 from services.channel.trace import DB_LIMIT, TraceError, read_mcap_trace
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
@@ -258,6 +259,7 @@ def cmd_trace_import(args) -> int:
         print(f"cosim trace import: unknown --format {args.format!r}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
+        check_output_file(args.out, replace=True)   # a trace is regenerated in place
         report = import_series(args.raw, args.out, args.sample_interval_s, args.step_s,
                                args.resample, args.los_level_dBm, notes=args.note)
     except TraceError as exc:
@@ -277,8 +279,9 @@ def cmd_trace_import(args) -> int:
 
 def cmd_trace_export(args) -> int:
     try:
+        check_output_file(args.out, replace=True)
         report = export_run(args.run, args.out)
-    except TraceError as exc:
+    except (TraceError, OutputError) as exc:
         print(f"cosim trace export: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     print(f"{report.source}: {report.rows} steps over {report.duration_s:g} s")

@@ -71,15 +71,20 @@ PRODUCER = {WORLD_STATE: "world", CHANNEL_LINK: "channel", PLANNER_COMMAND: "pla
             PLANNER_BUS_STATS: "planner", SAFETY_BUS_STATS: "safety"}
 
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+RUN_ID_RULE = "1-64 letters, digits, '_' or '-'"
 
 
 class ProtocolError(ValueError):
     """A message that must not be applied."""
 
 
+def is_run_id(text: object) -> bool:
+    return isinstance(text, str) and bool(_RUN_ID.match(text))
+
+
 def check_run_id(run_id: str) -> str:
-    if not isinstance(run_id, str) or not _RUN_ID.match(run_id):
-        raise ProtocolError(f"run id {run_id!r}: use 1-64 letters, digits, '_' or '-'")
+    if not is_run_id(run_id):
+        raise ProtocolError(f"run id {run_id!r}: use {RUN_ID_RULE}")
     return run_id
 
 
@@ -160,12 +165,20 @@ class Tuple:
     items: tuple
 
 
-XY = Tuple((Num(-1e6, 1e6), Num(-1e6, 1e6)))
-COORD = Num(-1e6, 1e6)
-RATE = Num(0.0, 1e7)
+#: Limits of the wire format. The scenario's ranges (services/settings.py) are derived from
+#: these, so that a scenario that loads can never produce a message that fails validation.
+COORD_LIMIT_M = 1e6            # |x|, |y| of every position on the wire
+SPEED_LIMIT_MPS = 100.0        # |v| of the robot and every obstacle velocity component
+ANGLE_LIMIT_RAD = 1e6          # |theta| of the robot (not wrapped: the planner needs it continuous)
+RATE_LIMIT_MBPS = 1e7
+MAX_OBSTACLES = 1000           # obstacles in one world/state message
 
-COMMAND_FIELDS = {"v_mps": Num(-100.0, 100.0), "omega_radps": Num(-100.0, 100.0),
-                  "rate_Mbps": RATE}
+XY = Tuple((Num(-COORD_LIMIT_M, COORD_LIMIT_M), Num(-COORD_LIMIT_M, COORD_LIMIT_M)))
+COORD = Num(-COORD_LIMIT_M, COORD_LIMIT_M)
+SPEED = Num(-SPEED_LIMIT_MPS, SPEED_LIMIT_MPS)
+RATE = Num(0.0, RATE_LIMIT_MBPS)
+
+COMMAND_FIELDS = {"v_mps": SPEED, "omega_radps": Num(-100.0, 100.0), "rate_Mbps": RATE}
 
 SCHEMAS: dict[str, dict] = {
     TICK: {},
@@ -177,14 +190,14 @@ SCHEMAS: dict[str, dict] = {
                          # real-time mode: deadline - arrival of safety/command (negative: late)
                          "slack_ms": Num(-1e9, 1e9)},
     WORLD_STATE: {
-        "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-1e6, 1e6)}),
+        "robot": Obj({"x_m": COORD, "y_m": COORD, "theta_rad": Num(-ANGLE_LIMIT_RAD, ANGLE_LIMIT_RAD)}),
         "buffer_Mb": Num(0.0, 1e9),
         "lost_Mb": Num(0.0, 1e12),
         "sent_Mb": Num(0.0, 1e12),
         "last_command": Obj(COMMAND_FIELDS),
         "obstacles": List(Obj({"id": Int(0, 10_000), "x_m": COORD, "y_m": COORD,
-                               "vx_mps": Num(-100.0, 100.0), "vy_mps": Num(-100.0, 100.0),
-                               "radius_m": Num(0.0, 100.0)}), max_len=1000),
+                               "vx_mps": SPEED, "vy_mps": SPEED,
+                               "radius_m": Num(0.0, 100.0)}), max_len=MAX_OBSTACLES),
     },
     CHANNEL_LINK: {"los": Bool(), "distance_m": Num(0.0, 1e7), "path_gain_dB": Num(-1e4, 1e4),
                    "fading_dB": Num(-1e4, 1e4), "cnr_dB": Num(-1e4, 1e4)},

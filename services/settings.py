@@ -22,6 +22,14 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from services import protocol
+
+#: Every position in a scenario (start, goal, workspace, base station, obstacles) lies
+#: within +-SITE_LIMIT_M: a 28 GHz small cell spans metres to hundreds of metres, and this
+#: keeps a position far inside the wire format's +-protocol.COORD_LIMIT_M while things move.
+SITE_LIMIT_M = 1e4
+#: rate_max_Mbps / bandwidth_MHz, bit/s/Hz (see Scenario._check_consistency).
+MAX_SPECTRAL_EFFICIENCY = 64.0
 
 class ScenarioError(ValueError):
     """A scenario value that is unknown, of the wrong type or out of range.
@@ -66,8 +74,10 @@ def _required(doc: str, *, length: int | None = None, lo=None, hi=None):
 class RobotSettings:
     """Unicycle robot (Pioneer 3-DX): z = [x, y, theta], u = [v, omega]."""
     start: tuple[float, float, float] = _required(
-        "start pose [x_m, y_m, theta_rad]", length=3)
-    goal: tuple[float, float] = _required("goal position [x_m, y_m]", length=2)
+        "start pose [x_m, y_m, theta_rad] (|theta_rad| <= 2 pi)", length=3,
+        lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)
+    goal: tuple[float, float] = _required("goal position [x_m, y_m]", length=2,
+                                          lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)
     goal_tolerance_m: float = _f(0.15, "the mission ends when the robot is this close to the goal",
                                  lo=0.01, hi=2.0)
     v_min_mps: float = _f(-0.5, "lower bound of the linear velocity v", lo=-5.0, hi=0.0)
@@ -95,7 +105,8 @@ class BufferSettings:
 
 @dataclass(frozen=True, kw_only=True)
 class BaseStationSettings:
-    position: tuple[float, float] = _f((0.0, 0.0), "base station position [x_m, y_m]", length=2)
+    position: tuple[float, float] = _f((0.0, 0.0), "base station position [x_m, y_m]", length=2,
+                                       lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,8 +117,10 @@ class ObstacleSettings:
     v dt + w_k with w_k ~ N(0, noise_std_m^2 I), so deviations from the nominal line
     accumulate, as for a person who drifts.
     """
-    position: tuple[float, float] = _required("initial centre [x_m, y_m]", length=2)
-    velocity: tuple[float, float] = _f((0.0, 0.0), "nominal velocity [vx_mps, vy_mps]", length=2)
+    position: tuple[float, float] = _required("initial centre [x_m, y_m]", length=2,
+                                              lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)
+    velocity: tuple[float, float] = _f((0.0, 0.0), "nominal velocity [vx_mps, vy_mps]", length=2,
+                                       lo=-protocol.SPEED_LIMIT_MPS, hi=protocol.SPEED_LIMIT_MPS)
     radius_m: float = _f(0.25, "blocking radius: the link is NLOS when the segment robot-BS "
                                "crosses this disc", lo=0.0, hi=5.0)
     noise_std_m: float = _f(0.01, "std of the per-step position noise", lo=0.0, hi=1.0)
@@ -305,19 +318,21 @@ class OrchestratorSettings:
 
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
-    name: str = _required("scenario name (used in summaries)")
+    name: str = _required(f"scenario name (used in summaries, run ids and output directories: "
+                          f"{protocol.RUN_ID_RULE})")
     dt_s: float = _f(0.1, "lockstep period Delta t", lo=0.001, hi=10.0)
     max_duration_s: float = _f(60.0, "the run stops here if the goal is not reached",
                                lo=0.001, hi=1e5)
     seed: int = _f(1, "seed of every random stream (obstacle noise, fading)", lo=0, hi=2**63 - 1)
     workspace: tuple[float, float, float, float] = _f(
         (0.0, 10.0, 0.0, 10.0), "[x_min, x_max, y_min, y_max] of the area the robot must stay in",
-        length=4)
+        length=4, lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)
     robot: RobotSettings = _required("robot section")
     buffer: BufferSettings = field(default_factory=BufferSettings, metadata={"doc": "buffer"})
     base_station: BaseStationSettings = field(default_factory=BaseStationSettings,
                                               metadata={"doc": "base station"})
-    obstacles: tuple[ObstacleSettings, ...] = field(default=(), metadata={"doc": "obstacles"})
+    obstacles: tuple[ObstacleSettings, ...] = field(
+        default=(), metadata={"doc": f"obstacles (at most {protocol.MAX_OBSTACLES})"})
     planner: PlannerSettings = field(default_factory=PlannerSettings, metadata={"doc": "planner"})
     safety: SafetySettings = field(default_factory=SafetySettings, metadata={"doc": "safety"})
     channel: ChannelSettings = field(default_factory=ChannelSettings, metadata={"doc": "channel"})
@@ -342,11 +357,57 @@ class Scenario:
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
 
+    def _check_reach(self) -> None:
+        """Nothing leaves the wire format's ranges during the run (ranges: services/protocol.py)."""
+        theta = self.robot.start[2]
+        if abs(theta) > 2 * math.pi:
+            raise ScenarioError("robot.start", list(self.robot.start),
+                                "theta_rad (the third value) must lie within [-2 pi, 2 pi]")
+        if 2 * math.pi + self.robot.omega_max_radps * self.max_duration_s > protocol.ANGLE_LIMIT_RAD:
+            raise ScenarioError("max_duration_s", self.max_duration_s,
+                                f"turning at robot.omega_max_radps = {self.robot.omega_max_radps} "
+                                f"for this long could take theta beyond the protocol's "
+                                f"+-{protocol.ANGLE_LIMIT_RAD:g} rad; shorten the run")
+        for i, o in enumerate(self.obstacles):
+            drift = 6 * o.noise_std_m * math.sqrt(self.max_steps)   # 6 sigma of the random walk
+            reach = max(abs(c) for c in o.position) + math.hypot(*o.velocity) * self.max_duration_s
+            if reach + drift > protocol.COORD_LIMIT_M:
+                raise ScenarioError(f"obstacles[{i}].velocity", list(o.velocity),
+                                    f"moving for max_duration_s = {self.max_duration_s:g} s this "
+                                    f"obstacle could reach {reach + drift:.3g} m, beyond the "
+                                    f"protocol's +-{protocol.COORD_LIMIT_M:g} m; lower its speed "
+                                    "or the duration")
+
+    def check_safe_start(self) -> None:
+        """Raise ScenarioError if an obstacle's safety disc covers the start or the goal.
+
+        Such a run is unsafe from step 0: the filter cannot leave a disc it starts in, and
+        a goal inside a disc cannot be reached safely (the CLI's --allow-unsafe-start runs
+        it anyway, e.g. to study the filter's recovery)."""
+        r = self.safety.r_safe_m
+        for i, o in enumerate(self.obstacles):
+            for what, (x, y) in (("robot.start", self.robot.start[:2]), ("robot.goal", self.robot.goal)):
+                d = math.hypot(x - o.position[0], y - o.position[1])
+                if d < r:
+                    raise ScenarioError(
+                        f"obstacles[{i}].position", list(o.position),
+                        f"obstacle {i}'s safety disc (safety.r_safe_m = {r:g} m) covers {what} "
+                        f"{[x, y]} ({d:.3g} m from its centre); move one of them, or pass "
+                        "--allow-unsafe-start to run it anyway")
+
     @property
     def max_steps(self) -> int:
         return int(round(self.max_duration_s / self.dt_s))
 
     def _check_consistency(self) -> None:
+        if not protocol.is_run_id(self.name):
+            raise ScenarioError("name", self.name, f"must be {protocol.RUN_ID_RULE} (it names the "
+                                                   "run's Zenoh keys and output directory)")
+        if len(self.obstacles) > protocol.MAX_OBSTACLES:
+            raise ScenarioError("obstacles", f"{len(self.obstacles)} obstacles",
+                                f"at most {protocol.MAX_OBSTACLES} (one world/state message "
+                                "carries them all)")
+        self._check_reach()
         x_min, x_max, y_min, y_max = self.workspace
         if not (x_min < x_max and y_min < y_max):
             raise ScenarioError("workspace", list(self.workspace),
@@ -360,6 +421,14 @@ class Scenario:
         if self.robot.v_min_mps >= self.robot.v_max_mps:
             raise ScenarioError("robot.v_min_mps", self.robot.v_min_mps,
                                 f"must be below robot.v_max_mps = {self.robot.v_max_mps}")
+        # MQAM power grows as 2^(R/B): past ~64 bit/s/Hz no radio exists, and 2^(R/B) soon
+        # overflows a float (a run would crash at its first transmission).
+        efficiency = self.channel.rate_max_Mbps / self.channel.bandwidth_MHz
+        if efficiency > MAX_SPECTRAL_EFFICIENCY:
+            raise ScenarioError("channel.rate_max_Mbps", self.channel.rate_max_Mbps,
+                                f"at most {MAX_SPECTRAL_EFFICIENCY:g} bit/s/Hz x channel.bandwidth_MHz "
+                                f"= {MAX_SPECTRAL_EFFICIENCY * self.channel.bandwidth_MHz:g} Mbps "
+                                f"(spectral efficiency; here {efficiency:.3g})")
         if self.planner.method != "proposed" and self.buffer.psi_Mbps > self.channel.rate_max_Mbps:
             raise ScenarioError("buffer.psi_Mbps", self.buffer.psi_Mbps,
                                 "the baselines send at R = psi: psi must not exceed "

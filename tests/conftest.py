@@ -61,9 +61,9 @@ def short_scenario_file(tmp_path):
     return make
 
 
-def _children_of(pid: int) -> list[int]:
-    """Every live descendant of pid (from /proc), to check that nothing is left behind."""
-    children: dict[int, list[int]] = {}
+def live_processes() -> list[tuple[int, int, int]]:
+    """(pid, parent pid, session id) of every live (not zombie) process, from /proc."""
+    out = []
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
@@ -72,9 +72,24 @@ def _children_of(pid: int) -> list[int]:
                 fields = f.read().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        if fields[0] == "Z":
-            continue
-        children.setdefault(int(fields[1]), []).append(int(entry))
+        if fields[0] != "Z":
+            out.append((int(entry), int(fields[1]), int(fields[3])))
+    return out
+
+
+def command_line(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode()[:200]
+    except OSError:
+        return "?"
+
+
+def _children_of(pid: int) -> list[int]:
+    """Every live descendant of pid (from /proc), to check that nothing is left behind."""
+    children: dict[int, list[int]] = {}
+    for child, parent, _sid in live_processes():
+        children.setdefault(parent, []).append(child)
     out, todo = [], [pid]
     while todo:
         for child in children.get(todo.pop(), []):
@@ -89,12 +104,7 @@ def no_leftover_processes():
     before = set(_children_of(os.getpid()))
     yield
     left = [pid for pid in _children_of(os.getpid()) if pid not in before]
-    names = {}
-    for pid in left:
-        try:
-            names[pid] = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode()[:200]
-        except OSError:
-            names[pid] = "?"
+    names = {pid: command_line(pid) for pid in left}
     for pid in left:
         try:
             os.kill(pid, signal.SIGKILL)
