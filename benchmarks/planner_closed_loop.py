@@ -30,8 +30,8 @@ sys.path.insert(0, str(REPO))
 from orchestrator.inprocess import run_inprocess  # noqa: E402
 from orchestrator.scenario import load_scenario, parse_override  # noqa: E402
 from services import protocol as p  # noqa: E402
+from services.settings import METHODS  # noqa: E402
 
-METHODS = ("proposed", "motion_baseline", "comm_baseline")
 
 
 def closed_loop_with_solver_stats(path: str, sets: list[str]):

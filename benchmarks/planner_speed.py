@@ -33,6 +33,7 @@ sys.path.insert(0, str(REPO))
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from planner_closed_loop import closed_loop_with_solver_stats  # noqa: E402
+from services.settings import METHODS  # noqa: E402
 
 PAPER_MS = {30: 34.0, 40: 55.0}
 MODES = ("ipopt", "sqp_rti")
@@ -61,7 +62,7 @@ def main() -> None:
     ap.add_argument("--horizons", type=int, nargs="+", default=[40])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(1, 21)))
     ap.add_argument("--method", default="proposed",
-                    choices=("proposed", "motion_baseline", "comm_baseline"))
+                    choices=METHODS)
     ap.add_argument("--jit", action="store_true", help="compiled functions (cached build)")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE", help="scenario override, as for cosim run")

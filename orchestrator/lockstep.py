@@ -42,6 +42,7 @@ import zenoh
 
 from orchestrator import metrics
 from orchestrator.recorder import Recorder
+from services import dataflow, threads
 from services import protocol as p
 from services.runtime import zenoh_config
 from services.settings import Scenario
@@ -161,6 +162,9 @@ class Lockstep:
         # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
         self.spawn_services = spawn_services
         self.zenoh_config_file = zenoh_config_file
+        # The cycle is derived from the services' declared contracts and checked here,
+        # when the run is set up (services/dataflow.py).
+        self.cycle = dataflow.cycle()
         self.procs: dict[str, subprocess.Popen] = {}
         self.closing = False   # set when the run starts closing its trace and services
         self.writing_trace = False   # inside the MCAP writer (see _trace_section)
@@ -175,16 +179,13 @@ class Lockstep:
         # deadline passed), and late answers waiting to be recorded (topic, message, lateness).
         self._t_start: float | None = None
         self._late_planner: dict[int, float] = {}
-        self._planner_topics = {t for t, svc in p.PRODUCER.items() if svc == "planner"}
+        self._planner_topics = {t for t, svc in self.cycle.producer.items() if svc == "planner"}
         self.late_messages: list[tuple[str, dict, float]] = []
         self.lateness_ms: list[float] = []
 
     # ------------------------------------------------------------------ processes
     def _start_services(self, endpoint: str) -> None:
-        env = dict(os.environ)
-        # One solver thread per service: four processes share two cores, and the
-        # solvers' results must not depend on thread scheduling.
-        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        env = threads.single_threaded_env()
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         for name in p.SERVICES:
@@ -310,7 +311,7 @@ class Lockstep:
                 produced = self._step(session, inbox, step)
                 record_started = time.perf_counter()
                 with self._trace_section():
-                    for topic in (*p.CYCLE_ORDER, p.ORCHESTRATOR_STATS):
+                    for topic in (*self.cycle.order, p.ORCHESTRATOR_STATS):
                         if topic in produced:   # real time: a late planner's messages come later
                             recorder.write(topic, produced[topic])
                             messages.append((topic, produced[topic]))
@@ -364,7 +365,7 @@ class Lockstep:
             except Exception:  # noqa: BLE001 - the fault record below matters more
                 pass
         if recorder is not None:
-            for topic in p.CYCLE_ORDER:   # the step in progress, as far as it got
+            for topic in self.cycle.order:   # the step in progress, as far as it got
                 if topic in self._partial:
                     recorder.write(topic, self._partial[topic])
             recorder.write(p.FAULT, stop)
@@ -434,7 +435,7 @@ class Lockstep:
         if self._recorder is not None:
             self._recorder.hold()
         self._publish(session, p.TICK, p.make(p.TICK, step, t_s, {}))
-        pending = {p.TICK, *p.PRODUCER}
+        pending = {p.TICK, *self.cycle.producer}
         produced: dict[str, dict] = {}
         safety_arrival = None
         # The orchestrator's own work this step (tick, decode, checks), not its waiting.
@@ -448,12 +449,12 @@ class Lockstep:
                 # planner (services/safety/component.py).
                 self._publish(session, p.DEADLINE, p.make(p.DEADLINE, step, t_s, {}))
                 realtime_deadline = None
-            late = sorted({p.PRODUCER.get(t, "orchestrator") for t in pending})
+            late = sorted({self.cycle.producer.get(t, "orchestrator") for t in pending})
             if now >= deadline:
                 # The culprit is the first service in cycle order still owing a message;
                 # the ones after it are waiting on it.
-                first = next(t for t in p.CYCLE_ORDER if t in pending)
-                culprit = p.PRODUCER.get(first, "orchestrator")
+                first = next(t for t in self.cycle.order if t in pending)
+                culprit = self.cycle.producer.get(first, "orchestrator")
                 raise RunError(f"service '{culprit}' did not answer step {step} within "
                                f"{orch.step_timeout_s:g} s (missing: {', '.join(sorted(pending))})",
                                service=culprit, step=step, kind="timeout")
@@ -512,13 +513,15 @@ class Lockstep:
         if self._recorder is not None:
             self._recorder.release()
         cycle_ms = (time.perf_counter() - t0) * 1e3
-        compute_ms = (produced[p.PLANNER_STATS]["solve_ms"] if p.PLANNER_STATS in produced else math.nan) \
-            + produced[p.SAFETY_STATS]["qp_ms"]
+        # The services' own compute this step, from the bus statistics every scheduler
+        # publishes (NaN when a late planner's have not come yet).
+        compute_ms = sum(produced[t]["compute_ms"] if t in produced else math.nan
+                         for t in map(p.bus_stats, p.SERVICES))
         if orch.realtime:
             budget_end = self._t_start + step * sc.dt_s + orch.realtime_budget_ms / 1e3
             slack_ms = (budget_end - safety_arrival) * 1e3
         else:
-            slack_ms = metrics.DEADLINE_MS - compute_ms
+            slack_ms = sc.dt_s * 1e3 - compute_ms   # against the cycle it would have in real time
         stats = p.make(p.ORCHESTRATOR_STATS, step, t_s, {
             "cycle_ms": cycle_ms,
             "wait_ms": max(0.0, cycle_ms - compute_ms) if math.isfinite(compute_ms) else cycle_ms,

@@ -24,9 +24,6 @@ from services.channel.model import cnr_dB, path_gain_dB, required_power_W
 from services.settings import Scenario
 from services.world.energy import comm_energy_J, motion_energy_J
 
-DEADLINE_MS = 100.0
-
-
 def group_by_step(messages: Iterable[tuple[str, dict]]) -> dict[int, dict[str, dict]]:
     steps: dict[int, dict[str, dict]] = defaultdict(dict)
     for topic, msg in messages:
@@ -125,7 +122,8 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
         "fallback_commands": sum(1 for c in cmds if c["nominal_source"] != "planner"),
         "solve_ms": _percentiles(solve),
         "qp_ms": _percentiles(qp),
-        "deadline_misses": sum(1 for c in compute if c > DEADLINE_MS),
+        "cycle_ms": dt * 1e3,   # a step whose compute exceeds it misses the real-time cycle
+        "deadline_misses": sum(1 for c in compute if c > dt * 1e3),
         "rejected_messages": rejected,
     }
 
@@ -170,7 +168,7 @@ def format_summary(s: dict) -> str:
     sm = s["solve_ms"]
     if sm["median"] is not None:
         lines.append(f"  compute  planner solve median {sm['median']:.1f} ms, p95 {sm['p95']:.1f} ms, "
-                     f"max {sm['max']:.1f} ms; {s['deadline_misses']} steps over {DEADLINE_MS:.0f} ms")
+                     f"max {sm['max']:.1f} ms; {s['deadline_misses']} steps over {s['cycle_ms']:.0f} ms")
     if s.get("realtime"):
         late = s["lateness_ms"]
         lines.append(f"  realtime {s['deadline_misses']} deadline misses ({s['fallback_sources']}), "

@@ -1,8 +1,10 @@
 """The contract of a service, and the scheduler that serves it.
 
-A component (mosaik style) declares what it reads and what it writes: a tuple of
-reactions, each with its inputs as (topic, step offset) pairs and the topics it writes.
-When every input of a reaction has arrived for step k, the scheduler calls
+A component (mosaik style) declares what it reads and what it writes, once, at class
+level: ``contract``, a tuple of reactions, each with its inputs as (topic, step offset)
+pairs, the topics it writes and the name of its handler method. The data-flow graph of
+the cycle (services/dataflow.py) is derived from these declarations. When every input of
+a reaction has arrived for step k, the scheduler calls
 
     handler(step, {topic: message}) -> {topic: body}
 
@@ -23,6 +25,8 @@ the component; once every reaction of a step has fired, the scheduler publishes
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -45,26 +49,32 @@ class Reaction:
     name: str
     inputs: tuple[tuple[str, int], ...]
     outputs: tuple[str, ...]
-    handler: Handler
+    handler: Handler | str   # in a class's contract: the name of the handler method
     deadline: str | None = None
     optional: tuple[str, ...] = ()
 
 
 class Component:
-    """Base class: subclasses set ``name`` and build ``reactions`` in ``__init__``."""
+    """Base class: subclasses set ``name`` (the service's name, protocol.SERVICES) and
+    ``contract`` (their reactions, with handler method names)."""
 
     name: str = "component"
-    reactions: tuple[Reaction, ...] = ()
+    contract: tuple[Reaction, ...] = ()
+
+    @functools.cached_property
+    def reactions(self) -> tuple[Reaction, ...]:
+        """The contract with each handler bound to this instance."""
+        return tuple(dataclasses.replace(r, handler=getattr(self, r.handler)) for r in self.contract)
 
     @property
     def reads(self) -> frozenset[str]:
-        return frozenset([topic for r in self.reactions for topic, _ in r.inputs]
-                         + [r.deadline for r in self.reactions if r.deadline])
+        return frozenset([topic for r in self.contract for topic, _ in r.inputs]
+                         + [r.deadline for r in self.contract if r.deadline])
 
     @property
     def writes(self) -> tuple[str, ...]:
         """What the component's reactions write, and the bus statistics its scheduler adds."""
-        return tuple(t for r in self.reactions for t in r.outputs) + (protocol.bus_stats(self.name),)
+        return tuple(t for r in self.contract for t in r.outputs) + (protocol.bus_stats(self.name),)
 
 
 class Scheduler:
@@ -83,6 +93,7 @@ class Scheduler:
         self.last_rejection = ""
         self._stats_topic = protocol.bus_stats(component.name)
         self._compute_ms: dict[int, float] = {}   # wall-clock of the handlers, per step
+        self._reads = component.reads
 
     def reject(self, topic: str, reason: str) -> list:
         self.rejected[topic] += 1
@@ -100,7 +111,7 @@ class Scheduler:
     def offer(self, topic: str, message: dict) -> list[tuple[str, dict]]:
         """Take one validated message; return the messages to publish, in order."""
         step = message["step"]
-        if topic not in self.component.reads:
+        if topic not in self._reads:
             return self.reject(topic, "not an input of this service")
         if not self._newest - 1 <= step <= self._newest + 1:
             return self.reject(topic, f"step {step} outside the window around step {self._newest}")

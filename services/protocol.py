@@ -27,7 +27,8 @@ from typing import Any
 
 import msgpack
 
-from services.types import Command, Obstacle, Observation, Pose
+from services.types import (Command, Link, Obstacle, Observation, PlannedInputs, Pose,
+                            Transmission)
 
 PROTOCOL_VERSION = 1
 ROOT = "cosim"
@@ -57,18 +58,9 @@ CHANNEL_BUS_STATS = bus_stats("channel")
 PLANNER_BUS_STATS = bus_stats("planner")
 SAFETY_BUS_STATS = bus_stats("safety")
 
-#: The order in which one step's messages are produced (each waits on the one before).
-CYCLE_ORDER = (TICK, WORLD_STATE, WORLD_BUS_STATS, CHANNEL_LINK, PLANNER_COMMAND, PLANNER_STATS,
-               PLANNER_BUS_STATS, SAFETY_COMMAND, SAFETY_STATS, SAFETY_BUS_STATS, CHANNEL_TX,
-               CHANNEL_BUS_STATS)
-
+#: The services, each its own process (services/<name>/); who writes what, and in which
+#: order within a step, is derived from their contracts (services/dataflow.py).
 SERVICES = ("world", "channel", "planner", "safety")
-
-#: Who publishes what in every step (the orchestrator waits for all of these).
-PRODUCER = {WORLD_STATE: "world", CHANNEL_LINK: "channel", PLANNER_COMMAND: "planner",
-            PLANNER_STATS: "planner", SAFETY_COMMAND: "safety", SAFETY_STATS: "safety",
-            CHANNEL_TX: "channel", WORLD_BUS_STATS: "world", CHANNEL_BUS_STATS: "channel",
-            PLANNER_BUS_STATS: "planner", SAFETY_BUS_STATS: "safety"}
 
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 RUN_ID_RULE = "1-64 letters, digits, '_' or '-'"
@@ -323,7 +315,8 @@ ENCODING = "application/msgpack"
 
 
 # ----------------------------------------------------------------------------- bodies <-> types
-# The cores never see messages; these are the only translations between the two.
+# The cores never see messages; these are the only translations between the two. A body's
+# field order is its order on the wire (msgpack maps keep it), so it is fixed here.
 
 def command_body(c) -> dict:
     return {"v_mps": float(c.v_mps), "omega_radps": float(c.omega_radps),
@@ -356,3 +349,61 @@ def observation_of(state_msg: dict):
         obstacles=tuple(Obstacle(id=o["id"], x_m=o["x_m"], y_m=o["y_m"], vx_mps=o["vx_mps"],
                                  vy_mps=o["vy_mps"], radius_m=o["radius_m"])
                         for o in state_msg["obstacles"]))
+
+
+def link_body(link: Link) -> dict:
+    return {"los": link.los, "distance_m": link.distance_m, "path_gain_dB": link.path_gain_dB,
+            "fading_dB": link.fading_dB, "cnr_dB": link.cnr_dB}
+
+
+def link_of(body: dict) -> Link:
+    return Link(los=body["los"], distance_m=body["distance_m"], path_gain_dB=body["path_gain_dB"],
+                fading_dB=body["fading_dB"], cnr_dB=body["cnr_dB"])
+
+
+def tx_body(tx: Transmission) -> dict:
+    return {"rate_cmd_Mbps": tx.rate_cmd_Mbps, "rate_sent_Mbps": tx.rate_sent_Mbps,
+            "tx_power_W": tx.tx_power_W, "power_violation": tx.power_violation,
+            "rate_max_power_Mbps": tx.rate_max_power_Mbps}
+
+
+def tx_of(body: dict) -> Transmission:
+    return Transmission(rate_cmd_Mbps=body["rate_cmd_Mbps"], rate_sent_Mbps=body["rate_sent_Mbps"],
+                        tx_power_W=body["tx_power_W"], power_violation=body["power_violation"],
+                        rate_max_power_Mbps=body["rate_max_power_Mbps"])
+
+
+def planner_command_body(out) -> dict:
+    """planner/command from a services.planner.nmpc.PlannerOutput: u_0 and the whole plan
+    (the safety filter's real-time fallback uses the plan's next input)."""
+    return {**command_body(out.command),
+            "plan": [[float(x), float(y)] for x, y in out.plan_xy],
+            "plan_v_mps": [float(v) for v in out.plan_v_mps],
+            "plan_omega_radps": [float(w) for w in out.plan_omega_radps],
+            "plan_rate_Mbps": [float(r) for r in out.plan_rate_Mbps],
+            "plan_buffer_Mb": [float(b) for b in out.plan_buffer_Mb],
+            "solver_ok": bool(out.success)}
+
+
+def planner_stats_body(out) -> dict:
+    return {"solve_ms": float(out.solve_ms), "iterations": int(out.iterations),
+            "status": str(out.status)[:200]}
+
+
+def planned_inputs_of(body: dict) -> PlannedInputs:
+    """The planned inputs of a planner/command body."""
+    return PlannedInputs(v_mps=tuple(body["plan_v_mps"]),
+                         omega_radps=tuple(body["plan_omega_radps"]),
+                         rate_Mbps=tuple(body["plan_rate_Mbps"]))
+
+
+def safety_command_body(out, nominal_source: str) -> dict:
+    """safety/command from a services.safety.cbf.SafetyOutput and where its nominal came from."""
+    return {**command_body(out.command), "intervened": bool(out.intervened),
+            "feasible": bool(out.feasible), "nominal_source": nominal_source,
+            # No obstacle: +inf, sent as the schema's largest finite value (JSON has no inf).
+            "min_barrier_m2": min(float(out.min_barrier), 1e12)}
+
+
+def safety_stats_body(out) -> dict:
+    return {"qp_ms": float(out.qp_ms), "status": str(out.status)[:200]}

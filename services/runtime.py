@@ -29,7 +29,7 @@ import zenoh
 from services import protocol as p
 from services.component import Scheduler
 from services.registry import build_component
-from services.settings import Scenario
+from services.settings import OrchestratorSettings, Scenario
 
 _STOP = "__stop__"
 
@@ -71,7 +71,7 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Sce
                        f"within {timeout_s:.0f} s")
 
 
-def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float = 60.0,
+def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float,
           parent_pid: int | None = None, config_file: str | None = None) -> int:
     inbox: queue.Queue = queue.Queue()
 
@@ -141,8 +141,10 @@ def main(name: str, argv: list[str] | None = None) -> int:
     parser.add_argument("--zenoh-config", metavar="FILE",
                         help="Zenoh JSON5 configuration to start from (TLS, ACL, several hosts: "
                              "see deploy/)")
-    parser.add_argument("--startup-timeout-s", type=float, default=60.0,
-                        help="how long to wait for the orchestrator's scenario (default 60)")
+    default_wait = OrchestratorSettings().startup_timeout_s   # the orchestrator waits as long
+    parser.add_argument("--startup-timeout-s", type=float, default=default_wait,
+                        help=f"how long to wait for the orchestrator's scenario (default "
+                             f"{default_wait:g}, orchestrator.startup_timeout_s)")
     parser.add_argument("--parent-pid", type=int, default=None,
                         help="leave when this process (the orchestrator that started us) is gone")
     args = parser.parse_args(argv)

@@ -30,6 +30,9 @@ from services import protocol
 SITE_LIMIT_M = 1e4
 #: rate_max_Mbps / bandwidth_MHz, bit/s/Hz (see Scenario._check_consistency).
 MAX_SPECTRAL_EFFICIENCY = 64.0
+#: planner.method: the proposed method first, then the paper's two baselines (Sec. V).
+METHODS = ("proposed", "motion_baseline", "comm_baseline")
+BASELINES = METHODS[1:]
 
 class ScenarioError(ValueError):
     """A scenario value that is unknown, of the wrong type or out of range.
@@ -195,7 +198,7 @@ class PlannerSettings:
     """NMPC of Sec. IV-A with the paper's weights (docs/model.md)."""
     method: str = _f("proposed", "'proposed' (R free), 'motion_baseline' (no communication "
                                  "terms, R = psi), 'comm_baseline' (full NMPC, R = psi)",
-                     choices=("proposed", "motion_baseline", "comm_baseline"))
+                     choices=METHODS)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
     input_weights: tuple[float, float, float] = _f(
         (0.5, 0.1, 0.0), "W = diag(v, omega, R) of the input cost l_u", length=3, lo=0.0)

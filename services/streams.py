@@ -8,7 +8,6 @@ numbers: comparisons are paired), and what one method does never shifts another 
 
 from __future__ import annotations
 
-import zlib
 
 import numpy as np
 
@@ -23,7 +22,3 @@ def stream(seed: int, step: int, purpose: int, index: int = 0) -> np.random.Gene
         raise ValueError("seed and step must be non-negative")
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, step, purpose, index])))
 
-
-def purpose_id(name: str) -> int:
-    """A stable id for a purpose named by a string (for extensions)."""
-    return zlib.crc32(name.encode()) + 1000

@@ -36,6 +36,35 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class Link:
+    """The channel of one step at the robot's true position (channel/link)."""
+    los: bool
+    distance_m: float
+    path_gain_dB: float
+    fading_dB: float
+    cnr_dB: float
+
+
+@dataclass(frozen=True)
+class Transmission:
+    """What the radio did with the commanded rate in one step (channel/tx)."""
+    rate_cmd_Mbps: float
+    rate_sent_Mbps: float
+    tx_power_W: float
+    power_violation: bool
+    rate_max_power_Mbps: float   # R^P_max at this step's realised CNR
+
+
+@dataclass(frozen=True)
+class PlannedInputs:
+    """The inputs of the planner's last plan, j = 0..N-1 (what the safety filter's
+    real-time fallback takes its next input from)."""
+    v_mps: tuple[float, ...]
+    omega_radps: tuple[float, ...]
+    rate_Mbps: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class Observation:
     """What the planner and the safety filter know at step k (from world/state_k).
 

@@ -26,7 +26,7 @@ def session_members(sid: int) -> list[str]:
 def test_interrupted_compare_exits_130_and_leaves_nothing_running(tmp_path, how):
     (tmp_path / "s.toml").write_text(SHORT_TOML.format(seed=1, method="proposed", duration=8.0))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator.cli", "compare", "s.toml", "--seeds", "1-3",
+        [sys.executable, "-m", "cosim.cli", "compare", "s.toml", "--seeds", "1-3",
          "--jobs", "2", "--out", "c"],
         cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, start_new_session=True)   # its own session: a terminal of its own, in effect

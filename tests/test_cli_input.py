@@ -24,7 +24,7 @@ SCENARIO1 = REPO / "scenarios" / "scenario1.toml"
 
 def cosim(*args, cwd: Path, timeout: float = 120, wrap: list[str] | None = None):
     """`cosim ARGS` as a user types it (a new process), in ``cwd``."""
-    cmd = [*(wrap or []), sys.executable, "-m", "orchestrator.cli", *map(str, args)]
+    cmd = [*(wrap or []), sys.executable, "-m", "cosim.cli", *map(str, args)]
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
                           stdin=subprocess.DEVNULL)
 

@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from orchestrator import compare, random_scenario, stats, sweep
-from orchestrator.batch import RunSpec, code_version, execute, parse_seeds, run_key
+from experiments import compare, random_scenario, stats, sweep
+from experiments.batch import code_version, execute, parse_seeds, run_key
 from services.settings import Scenario
 
 
@@ -114,7 +114,7 @@ def test_random_family_is_valid_and_reproducible(tmp_path):
 def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_processes):
     path = short_scenario_file(duration=1.0)
     out = tmp_path / "cmp"
-    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "compare", str(path), "--seeds", "1-2",
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "compare", str(path), "--seeds", "1-2",
                            "--methods", "proposed", "motion_baseline", "--jobs", "2", "--out", str(out)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -138,7 +138,7 @@ def test_interrupted_sweep_resumes_without_repeating_runs(short_scenario_file, t
                                                           no_leftover_processes):
     path = short_scenario_file(duration=0.5)
     out = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "orchestrator.cli", "sweep", str(path), "--grid",
+    cmd = [sys.executable, "-m", "cosim.cli", "sweep", str(path), "--grid",
            "buffer.psi_Mbps=100,300,500,700", "--jobs", "1", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 300

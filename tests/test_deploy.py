@@ -24,6 +24,7 @@ import zenoh
 from orchestrator.lockstep import Lockstep, free_port
 from orchestrator.recorder import read_messages
 from orchestrator.scenario import load_scenario
+from services import dataflow, threads
 from services import protocol as p
 from services.registry import build_component
 from services.runtime import zenoh_config
@@ -87,9 +88,7 @@ def wait_for(predicate, timeout_s: float, what: str):
 
 
 def _service_env() -> dict:
-    env = dict(os.environ)
-    env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return env
+    return threads.single_threaded_env()
 
 
 def _stop(procs) -> None:
@@ -187,7 +186,7 @@ def test_shipped_configs_parse_and_the_acl_follows_the_protocol(scenario1):
     assert "SERVICE" in _json(service, "transport/link/tls/connect_certificate")
 
     # The ACL is exactly what the protocol needs: each service publishes its own keys
-    # (PRODUCER), subscribes to and receives its inputs and the shutdown, learns the
+    # (dataflow.cycle().producer), subscribes to and receives its inputs and the shutdown, learns the
     # subscriptions, declares its own token, watches the orchestrator's and queries the
     # config. Any run id ("*").
     acl = _json(router, "access_control")
@@ -199,7 +198,7 @@ def test_shipped_configs_parse_and_the_acl_follows_the_protocol(scenario1):
     for name in p.SERVICES:
         component = build_component(name, scenario1)
         reads = component.reads | {p.SHUTDOWN}
-        writes = {t for t, producer in p.PRODUCER.items() if producer == name}
+        writes = {t for t, producer in dataflow.cycle().producer.items() if producer == name}
         assert set(component.writes) == writes, name
         expected = ({("ingress", "put", topic_key(t)) for t in writes}
                     | {("ingress", "declare_subscriber", topic_key(t)) for t in reads}
@@ -249,7 +248,7 @@ def test_full_run_over_tls_with_the_acl(short_scenario_file, tmp_path, no_leftov
             config_file = write_config(client_config(certs, port, name), tmp_path / f"{name}.json5")
             with open(logs / f"{name}.log", "wb") as log:
                 services.append(subprocess.Popen(
-                    [sys.executable, "-m", "orchestrator.cli", "service", name, "--run-id", run_id,
+                    [sys.executable, "-m", "cosim.cli", "service", name, "--run-id", run_id,
                      "--zenoh-config", str(config_file), "--startup-timeout-s", "40"],
                     cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     env=_service_env()))
@@ -401,7 +400,7 @@ def test_default_configuration_two_runs_at_once_are_isolated_and_on_loopback(
     for run_id in scenarios:
         messages = _deterministic(together[run_id].trace_path, run_id)
         assert messages == _deterministic(alone[run_id].trace_path, run_id), run_id
-        assert len(messages) == 11 * len([t for t in p.CYCLE_ORDER if not p.is_stats(t)])
+        assert len(messages) == 11 * len([t for t in dataflow.cycle().order if not p.is_stats(t)])
         assert together[run_id].summary["rejected_messages"]["orchestrator"] == {}
     # The two runs differ (another seed and method), so a mix-up could not go unnoticed.
     assert _deterministic(together["iso-a"].trace_path, "iso-a") != \
@@ -470,7 +469,7 @@ def test_services_and_orchestrator_through_a_standalone_router(short_scenario_fi
         for name in p.SERVICES:
             config_file = write_config(client_config(certs, port, name), tmp_path / f"{name}.json5")
             services.append(subprocess.Popen(
-                [sys.executable, "-m", "orchestrator.cli", "service", name, "--run-id", run_id,
+                [sys.executable, "-m", "cosim.cli", "service", name, "--run-id", run_id,
                  "--zenoh-config", str(config_file), "--startup-timeout-s", "40"],
                 cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL, env=_service_env()))

@@ -19,6 +19,7 @@ from orchestrator.inprocess import run_inprocess
 from orchestrator.lockstep import Lockstep, RunError
 from orchestrator.recorder import Recorder, read_messages, read_metadata
 from orchestrator.scenario import load_scenario
+from services import dataflow
 from services import protocol as p
 
 SUMMARY_KEYS = {"scenario", "method", "seed", "steps", "duration_s", "reached_goal",
@@ -49,7 +50,7 @@ def test_in_process_cycle_order(short_scenario_file):
         by_step.setdefault(msg["step"], []).append(topic)
     assert sorted(by_step) == list(range(11))
     for step, topics in by_step.items():
-        assert tuple(topics) == p.CYCLE_ORDER, step
+        assert tuple(topics) == dataflow.cycle().order, step
     # The world applies step k's filtered command: x_{k+1} follows from safety/command_k.
     states = [m for t, m in run.messages if t == p.WORLD_STATE]
     safe = [m for t, m in run.messages if t == p.SAFETY_COMMAND]
@@ -67,7 +68,7 @@ def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tm
     c = Lockstep(other_seed, text, tmp_path / "c", run_id="det-c").run()
 
     msgs_a = _deterministic(a.trace_path, "det-a")
-    assert len(msgs_a) == 21 * len([t for t in p.CYCLE_ORDER if not p.is_stats(t)])
+    assert len(msgs_a) == 21 * len([t for t in dataflow.cycle().order if not p.is_stats(t)])
     assert msgs_a == _deterministic(b.trace_path, "det-b")
 
     # Another seed: other fading (and obstacle noise), so other link messages.
@@ -77,7 +78,7 @@ def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tm
 
     # Within each step the messages come in the documented cycle order, log_time = t_s.
     for step, topics in _steps_in_file_order(a.trace_path, "det-a").items():
-        assert tuple(topics) == p.CYCLE_ORDER + (p.ORCHESTRATOR_STATS,), step
+        assert tuple(topics) == dataflow.cycle().order + (p.ORCHESTRATOR_STATS,), step
     assert all(t == round(m["t_s"] * 1e9) for _, t, m in msgs_a)
 
     # The transport changes nothing: the in-process cycle gives the same messages.
@@ -96,7 +97,7 @@ def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tm
 def test_cosim_run_command(short_scenario_file, tmp_path, no_leftover_processes):
     path = short_scenario_file(duration=1.0)
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(path),
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(path),
                            "--method", "motion_baseline", "--seed", "3", "--out", str(out)],
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
@@ -134,7 +135,7 @@ def test_services_started_by_hand(short_scenario_file, tmp_path, no_leftover_pro
     scenario, _ = load_scenario(short_scenario_file(duration=0.5))
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    services = [subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "service", name,
+    services = [subprocess.Popen([sys.executable, "-m", "cosim.cli", "service", name,
                                   "--run-id", "by-hand", "--endpoint", endpoint],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 for name in p.SERVICES]
@@ -156,7 +157,7 @@ def test_interrupting_cosim_run_leaves_a_readable_trace_and_no_process(short_sce
                                                                        sig, no_leftover_processes):
     path = short_scenario_file(duration=30.0)
     out = tmp_path / "int"
-    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     trace = out / "trace.mcap"
     deadline = time.monotonic() + 120
@@ -197,7 +198,7 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     from orchestrator.recorder import recover
     path = short_scenario_file(duration=30.0)
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out),
                              "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     trace = out / "trace.mcap"
     deadline = time.monotonic() + 120
@@ -210,7 +211,7 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
         list(read_messages(trace))          # no summary section: not readable as it is
     counts = recover(trace, tmp_path / "recovered.mcap")
     assert counts["messages"] > 0 and counts["metadata"] >= 2 and not counts["clean_end"]
-    cli = subprocess.run([sys.executable, "-m", "orchestrator.cli", "trace", "recover", str(trace),
+    cli = subprocess.run([sys.executable, "-m", "cosim.cli", "trace", "recover", str(trace),
                           "--out", str(tmp_path / "cli.mcap")], capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0 and f"{counts['messages']} messages" in cli.stdout
     assert list(read_messages(tmp_path / "cli.mcap")) == list(read_messages(tmp_path / "recovered.mcap"))
@@ -231,7 +232,7 @@ def test_a_double_ctrl_c_exits_130_and_leaves_no_process(short_scenario_file, tm
     the clean shutdown, it forces the exit): either way exit 130 and no process left."""
     path = short_scenario_file(duration=30.0)
     out = tmp_path / "forced"
-    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     trace = out / "trace.mcap"
     deadline = time.monotonic() + 120

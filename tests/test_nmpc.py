@@ -76,7 +76,7 @@ def blocked(scenario, x, y, shrink_m=0.0):
 def assert_plan_admissible(planner: NmpcPlanner, out: PlannerOutput, obs: Observation):
     sc = planner.scenario
     rb, ch = sc.robot, sc.channel
-    inputs = planner.last_plan_inputs                      # [v, omega, R_Mbps], j = 0..N-1
+    inputs = np.column_stack([out.plan_v_mps, out.plan_omega_radps, out.plan_rate_Mbps])
     assert inputs.shape == (sc.planner.horizon, 3)
     assert np.all(inputs[:, 0] >= rb.v_min_mps - TOL) and np.all(inputs[:, 0] <= rb.v_max_mps + TOL)
     assert np.all(np.abs(inputs[:, 1]) <= rb.omega_max_radps + TOL)
@@ -365,7 +365,7 @@ def test_failed_solve_returns_an_admissible_fallback():
     good = NmpcPlanner(make_scenario("proposed", horizon=20))
     first = good.make_step(obs)
     assert first.success
-    planned_next = good.last_plan_inputs[1]
+    planned_next = (first.plan_v_mps[1], first.plan_omega_radps[1], first.plan_rate_Mbps[1])
     good._solver_warm = planner._solver_warm          # the 1-iteration solver: fails
     nxt = Observation(step=1, t_s=obs.t_s + 0.1, pose=Pose(*first.plan_xy[1], 0.0),
                       buffer_Mb=first.plan_buffer_Mb[1], last_command=first.command,
@@ -423,8 +423,7 @@ def test_a_qp_that_hpipm_does_not_finish_is_retried_then_solved_by_ipopt():
     sc = make_scenario(solver="sqp_rti")
     planner = NmpcPlanner(sc)
     first, retry = planner._rti_attempts
-    one_iteration = solvers.RtiStep(first.qp_data, {**first.hpipm_opts, "iter_max": 1},
-                                    inf=first.inf)
+    one_iteration = first.variant(iter_max=1)
     obs = observation(sc, 2.6, 5.0, 0.0, v=0.8)
     obs, out = warm_step(planner, obs)
     assert out.status == "rti"

@@ -1,4 +1,4 @@
-"""Figures from recorded traces (orchestrator/plots.py).
+"""Figures from recorded traces (experiments/plots.py).
 
 Real short runs of Scenario 1 (four service processes each, MCAP written) are plotted;
 the vectorised LOS/CNR map is checked against the channel model's scalar functions.
@@ -15,7 +15,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from orchestrator import plots
+from experiments import plots
 from orchestrator.lockstep import Lockstep
 from orchestrator.recorder import read_messages, read_metadata
 from orchestrator.scenario import load_scenario

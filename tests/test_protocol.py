@@ -1,12 +1,15 @@
 """The wire protocol: keys, schemas, validation; the component contracts agree with it."""
 
 import math
+import subprocess
+import sys
 
 import msgpack
 import pytest
 
+from services import dataflow
 from services import protocol as p
-from services.registry import COMPONENTS
+from services.registry import component_class
 from services.component import Component, Reaction, Scheduler
 
 
@@ -65,17 +68,46 @@ def test_only_stats_topics_carry_wall_clock_fields():
         assert not timing or p.is_stats(topic), (topic, timing)
 
 
-def test_component_contracts_match_the_protocol(scenario1):
-    """Every topic the orchestrator waits for has exactly one producer, as declared."""
-    from services.registry import build_component
-    writers = {}
-    for name in COMPONENTS:
-        comp = build_component(name, scenario1)
-        for topic in comp.writes:
-            writers.setdefault(topic, []).append(name)
-        assert comp.reads <= set(p.SCHEMAS), name
-    assert writers == {t: [svc] for t, svc in p.PRODUCER.items()}
-    assert set(p.CYCLE_ORDER) == {p.TICK, *p.PRODUCER}
+def test_the_cycle_is_derived_from_the_contracts_in_this_exact_order():
+    """mosaik style: the execution order of one step, as the contracts imply it."""
+    c = dataflow.cycle()
+    assert c.order == (p.TICK, p.WORLD_STATE, p.WORLD_BUS_STATS, p.CHANNEL_LINK,
+                       p.PLANNER_COMMAND, p.PLANNER_STATS, p.PLANNER_BUS_STATS,
+                       p.SAFETY_COMMAND, p.SAFETY_STATS, p.SAFETY_BUS_STATS,
+                       p.CHANNEL_TX, p.CHANNEL_BUS_STATS)
+    for svc in p.SERVICES:
+        cls = component_class(svc)
+        written = {t for r in cls.contract for t in r.outputs} | {p.bus_stats(svc)}
+        assert c.topics_of(svc) == written, svc
+        assert {t for r in cls.contract for t, _ in r.inputs} <= set(p.SCHEMAS), svc
+
+
+def _contract(*reactions):
+    return tuple(Reaction(name, inputs, outputs, "h") for name, inputs, outputs in reactions)
+
+
+def test_a_malformed_graph_is_refused_when_the_run_is_set_up():
+    ok = {"world": _contract(("state", ((p.TICK, 0),), (p.WORLD_STATE,)))}
+    assert dataflow.derive(ok).order == (p.TICK, p.WORLD_STATE, p.WORLD_BUS_STATS)
+    twice = {**ok, "channel": _contract(("x", ((p.TICK, 0),), (p.WORLD_STATE,)))}
+    with pytest.raises(dataflow.DataflowError, match="written by world and channel"):
+        dataflow.derive(twice)
+    unread = {"world": _contract(("state", ((p.CHANNEL_LINK, 0),), (p.WORLD_STATE,)))}
+    with pytest.raises(dataflow.DataflowError, match="nobody writes"):
+        dataflow.derive(unread)
+    loop = {"world": _contract(("a", ((p.CHANNEL_LINK, 0),), (p.WORLD_STATE,))),
+            "channel": _contract(("b", ((p.WORLD_STATE, 0),), (p.CHANNEL_LINK,)))}
+    with pytest.raises(dataflow.DataflowError, match="same-step cycle"):
+        dataflow.derive(loop)
+    previous_step = {"world": _contract(("a", ((p.TICK, 0), (p.CHANNEL_LINK, -1)), (p.WORLD_STATE,))),
+                     "channel": _contract(("b", ((p.WORLD_STATE, 0),), (p.CHANNEL_LINK,)))}
+    assert dataflow.derive(previous_step).order[:2] == (p.TICK, p.WORLD_STATE)   # no cycle
+
+
+def test_reading_the_contracts_loads_no_solver():
+    code = ("import sys; from services import dataflow; dataflow.cycle(); "
+            "assert 'casadi' not in sys.modules and 'clarabel' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_scheduler_fires_once_when_all_inputs_are_there():
@@ -84,10 +116,11 @@ def test_scheduler_fires_once_when_all_inputs_are_there():
     class Echo(Component):
         name = "world"   # a real service name: its scheduler writes world/bus/stats
 
-        def __init__(self):
-            self.reactions = (Reaction("r", ((p.TICK, 0), (p.CHANNEL_TX, -1)), (p.SHUTDOWN,),
-                                       lambda step, inp: calls.append((step, sorted(inp))) or
-                                       {p.SHUTDOWN: {"reason": f"step {step}"}}),)
+        contract = (Reaction("r", ((p.TICK, 0), (p.CHANNEL_TX, -1)), (p.SHUTDOWN,), "on_r"),)
+
+        def on_r(self, step, inp):
+            calls.append((step, sorted(inp)))
+            return {p.SHUTDOWN: {"reason": f"step {step}"}}
 
     s = Scheduler(Echo())
     tick = lambda k: p.make(p.TICK, k, k * 0.1, {})
@@ -129,3 +162,20 @@ def test_bad_items_in_long_numeric_lists_are_rejected(bad):
         msg[field][17] = item
         with pytest.raises(p.ProtocolError, match=rf"{field}\[17\]"):
             p.decode(p.PLANNER_COMMAND, msgpack.packb(msg))
+
+
+def test_docs_protocol_md_is_generated_from_the_schemas():
+    """docs/protocol.md is what docs/make_protocol_md.py writes (regenerate it after a
+    protocol change), and it lists every field of every topic."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "docs" / "make_protocol_md.py"
+    spec = importlib.util.spec_from_file_location("make_protocol_md", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    text = module.render()
+    assert module.PATH.read_text() == text, "run: python docs/make_protocol_md.py"
+    for topic, schema in p.SCHEMAS.items():
+        section = text.split(f"### `{topic}`\n", 1)[1].split("\n### ", 1)[0]
+        for name in schema:
+            assert f"| `{name}` |" in section, (topic, name)

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from orchestrator.cli import main
+from cosim.cli import main
 from orchestrator.scenario import load_scenario, parse_override
 from services.settings import Scenario, ScenarioError, iter_keys
 from tests.conftest import REPO, SCENARIOS
@@ -65,7 +65,7 @@ def test_cli_refuses_bad_scenario_with_exit_2_and_writes_nothing(tmp_path, capsy
 
 
 def test_cosim_console_script_help():
-    out = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--help"],
+    out = subprocess.run([sys.executable, "-m", "cosim.cli", "run", "--help"],
                          capture_output=True, text=True, check=True).stdout
     for flag in ("--method", "--seed", "--psi-Mbps", "--set", "--out"):
         assert flag in out

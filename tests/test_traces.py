@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator import traces
-from orchestrator.cli import main as cli_main
+from cosim import trace_commands
+from cosim.cli import main as cli_main
 from orchestrator.inprocess import run_inprocess
 from orchestrator.recorder import read_messages, read_metadata
 from orchestrator.scenario import load_scenario
@@ -80,11 +80,11 @@ def test_record_export_replay_gives_identical_messages(tmp_path, short_scenario_
     text = path.read_text()
     recorded = Lockstep(scenario, text, tmp_path / "rec", run_id="rec").run()
     csv = tmp_path / "exported.csv"
-    assert traces.main(["export", str(tmp_path / "rec"), "--out", str(csv)]) == 0
+    assert cli_main(["trace", "export", str(tmp_path / "rec"), "--out", str(csv)]) == 0
     header = [line for line in csv.read_text().splitlines() if not line.startswith("#")][0]
     assert header == "t_s,cnr_dB,los"
 
-    replay_sc, resolved = load_scenario(path, traces.apply_channel_trace_option([], csv))
+    replay_sc, resolved = load_scenario(path, trace_commands.apply_channel_trace_option([], csv))
     assert replay_sc.channel.kind == "trace" and replay_sc.channel.trace == str(csv.resolve())
     assert replay_sc.channel.trace_sha256 == file_sha256(csv)
     replayed = Lockstep(replay_sc, text, tmp_path / "rep", run_id="rep").run()
@@ -117,7 +117,7 @@ def test_record_export_replay_gives_identical_messages(tmp_path, short_scenario_
             if line and not line.startswith("#")][1:]
     worse.write_text("t_s,cnr_dB,los\n" + "".join(f"{t},{float(c) - 40.0!r},{l}\n"
                                                    for t, c, l in rows))
-    other, _ = load_scenario(path, traces.apply_channel_trace_option([], worse))
+    other, _ = load_scenario(path, trace_commands.apply_channel_trace_option([], worse))
     changed = by_topic(run_inprocess(other).messages, (p.CHANNEL_TX,))
     assert [m for _, m in changed] != [m for t, _, m in a if t == p.CHANNEL_TX]
 
@@ -270,7 +270,7 @@ def test_relative_trace_paths_are_relative_to_the_scenario_file(tmp_path, monkey
     assert TraceChannel(Scenario.from_dict(resolved)).link(0, Pose(1, 1, 0), ()).cnr_dB == 50.0
     # --channel-trace is relative to the working directory.
     plain = write_scenario(scen_dir, {}, name="plain.toml")
-    sc, _ = load_scenario(plain, traces.apply_channel_trace_option([], "t.csv"))
+    sc, _ = load_scenario(plain, trace_commands.apply_channel_trace_option([], "t.csv"))
     assert sc.channel.trace == str((tmp_path / "data" / "t.csv").resolve())
 
 
@@ -366,7 +366,7 @@ def test_trace_error_survives_pickling():
 
 def immerse_import(tmp_path, raw: Path, *extra: str) -> tuple[Path, np.ndarray, np.ndarray]:
     out = tmp_path / (raw.stem + ".csv")
-    assert traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
+    assert cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
                         "--out", str(out), *extra]) == 0
     tr = read_trace(out, "excess_loss")
     return out, tr.t_s, tr.value_dB
@@ -407,7 +407,7 @@ def test_import_los_run_has_no_dip_and_the_time_scale_is_the_given_interval(tmp_
     raw = PEDESTRIAN_PRX[0]
     dip_t = int(np.argmin(np.loadtxt(raw, delimiter=","))) * 0.002
     out = tmp_path / "slow.csv"
-    assert traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "0.002",
+    assert cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "0.002",
                         "--out", str(out)]) == 0
     tr = read_trace(out, "excess_loss")
     k = int(np.argmax(tr.value_dB))
@@ -421,7 +421,7 @@ def test_imported_trace_drives_scenario1_pedestrian(tmp_path):
     path = tmp_path / "scenarios" / "scenario1_pedestrian.toml"
     path.write_text(text)
     raw = IMMERSE / "pedestrian_track1_run0_UE_A_5G_prx_rsrp.csv"
-    assert traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
+    assert cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
                         "--out", str(tmp_path / "traces" / "immerse_pedestrian_run0.csv")]) == 0
     scenario, _ = load_scenario(path)
     assert scenario.channel.trace_mode == "excess_loss" and scenario.channel.trace_end == "loop"
@@ -458,7 +458,7 @@ def test_imported_trace_drives_scenario1_pedestrian(tmp_path):
 def test_bad_raw_series_are_refused(tmp_path, capsys, text, line, problem):
     raw = write_csv(tmp_path / "raw.csv", text)
     out = tmp_path / "out" / "t.csv"
-    assert traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
+    assert cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "0.001",
                         "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert str(raw) in err and f"line {line}:" in err and problem in err, err
@@ -469,16 +469,16 @@ def test_bad_import_and_export_arguments(tmp_path, capsys):
     raw = write_csv(tmp_path / "raw.csv", "-67,-68,-67")
     out = tmp_path / "t.csv"
     # a window shorter than a sample
-    assert traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "0.5",
+    assert cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "0.5",
                         "--step-s", "0.1", "--out", str(out)]) == 2
     assert "shorter than the sample interval" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:        # the interval is required
-        traces.main(["import", str(raw), "--format", "series", "--out", str(out)])
+        cli_main(["trace", "import", str(raw), "--format", "series", "--out", str(out)])
     assert exc.value.code == 2 and "--sample-interval-s" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        traces.main(["import", str(raw), "--format", "series", "--sample-interval-s", "-1",
+        cli_main(["trace", "import", str(raw), "--format", "series", "--sample-interval-s", "-1",
                      "--out", str(out)])
-    assert traces.main(["export", str(tmp_path / "no-run"), "--out", str(out)]) == 2
+    assert cli_main(["trace", "export", str(tmp_path / "no-run"), "--out", str(out)]) == 2
     assert "no such run trace" in capsys.readouterr().err
     assert not out.exists()
 
@@ -486,12 +486,12 @@ def test_bad_import_and_export_arguments(tmp_path, capsys):
 def test_trace_commands_register_with_argparse(capsys):
     parser = argparse.ArgumentParser(prog="cosim")
     sub = parser.add_subparsers(dest="command", required=True)
-    traces.add_trace_commands(sub)
+    trace_commands.add_trace_commands(sub)
     args = parser.parse_args(["trace", "import", "raw.csv", "--format", "series",
                               "--sample-interval-s", "0.001", "--out", "t.csv"])
-    assert args.func is traces.cmd_trace_import and args.step_s == 0.1 and args.resample == "worst"
+    assert args.func is trace_commands.cmd_trace_import and args.step_s == 0.1 and args.resample == "worst"
     args = parser.parse_args(["trace", "export", "runs/x", "--out", "t.csv"])
-    assert args.func is traces.cmd_trace_export and args.run == "runs/x"
+    assert args.func is trace_commands.cmd_trace_export and args.run == "runs/x"
     helps = {}
     for name in ("import", "export"):
         with pytest.raises(SystemExit):
@@ -502,9 +502,9 @@ def test_trace_commands_register_with_argparse(capsys):
         assert flag in helps["import"]
     assert "RUN_DIR" in helps["export"]
     run = argparse.ArgumentParser()
-    traces.add_channel_trace_argument(run)
+    trace_commands.add_channel_trace_argument(run)
     assert run.parse_args(["--channel-trace", "x.csv"]).channel_trace == "x.csv"
-    assert traces.apply_channel_trace_option([("seed", 2)], None) == [("seed", 2)]
+    assert trace_commands.apply_channel_trace_option([("seed", 2)], None) == [("seed", 2)]
 
 
 def test_docs_describe_every_mode_and_column():

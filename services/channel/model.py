@@ -25,12 +25,11 @@ violation; under ``clip`` the radio obeys P_max and sends at most R^P_max(gamma)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Iterable
 
 from services import streams
 from services.settings import ChannelSettings, Scenario
-from services.types import Obstacle, Pose
+from services.types import Link, Obstacle, Pose, Transmission
 
 LN10_OVER_10 = math.log(10.0) / 10.0
 
@@ -107,24 +106,6 @@ def max_rate_for_power_Mbps(cnr: float, power_W: float, ch: ChannelSettings) -> 
 
 
 # ----------------------------------------------------------------------------- the core
-
-@dataclass(frozen=True)
-class Link:
-    los: bool
-    distance_m: float
-    path_gain_dB: float
-    fading_dB: float
-    cnr_dB: float
-
-
-@dataclass(frozen=True)
-class Transmission:
-    rate_cmd_Mbps: float
-    rate_sent_Mbps: float
-    tx_power_W: float
-    power_violation: bool
-    rate_max_power_Mbps: float   # R^P_max at this step's realised CNR
-
 
 class ChannelModel:
     """Per step: ``link`` (geometry + fading) and ``transmit`` (rate -> power)."""

@@ -6,7 +6,7 @@ measured one, read from ``channel.trace``; ``channel.trace_mode`` says what the 
 - ``cnr``: a time series ``t_s, cnr_dB[, los]``, replayed in simulated time (step k reads
   t = k dt + trace_offset_s), linearly interpolated between samples; a time equal to a
   sample time returns that sample exactly (no interpolation rounding), which is what makes
-  the replay of an exported run (orchestrator/traces.py) bit-identical.
+  the replay of an exported run (experiments/channel_traces.py) bit-identical.
 - ``excess_loss``: ``t_s, excess_loss_dB[, los]``, the measured loss beyond line of sight,
   added to the modelled LOS path loss at the robot's true distance (or to the LOS/NLOS
   path loss, ``trace_obstacles_block = true``).
@@ -38,10 +38,9 @@ from typing import Iterable
 
 import numpy as np
 
-from services.channel.model import (ChannelModel, Link, Transmission, cnr_dB, line_of_sight,
-                                    path_gain_dB)
+from services.channel.model import ChannelModel, cnr_dB, line_of_sight, path_gain_dB
 from services.settings import Scenario, ScenarioError
-from services.types import Obstacle, Pose
+from services.types import Link, Obstacle, Pose, Transmission
 
 #: mode -> (required columns, optional columns), in the order the docs list them.
 COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {

@@ -127,17 +127,13 @@ import os
 import time
 from dataclasses import dataclass
 
-# Single-threaded solver (determinism; and the services share two cores): Ipopt's MUMPS
-# calls CasADi's bundled OpenBLAS, which otherwise starts one thread per core. It reads
-# this when the Ipopt plugin is loaded, i.e. at the first nlpsol below.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import casadi as ca
+import numpy as np
 
-import casadi as ca  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.planner import solvers  # noqa: E402
-from services.settings import Scenario  # noqa: E402
-from services.types import Command, Observation  # noqa: E402
+from services import threads
+from services.planner import solvers
+from services.settings import Scenario
+from services.types import Command, Observation
 
 _LN2 = math.log(2.0)
 _LN10_OVER_10 = math.log(10.0) / 10.0
@@ -158,6 +154,8 @@ class PlannerOutput:
     plan_xy: tuple[tuple[float, float], ...]    # predicted positions, j = 0..N
     plan_buffer_Mb: tuple[float, ...]           # predicted buffer, j = 0..N
     plan_rate_Mbps: tuple[float, ...]           # planned rates, j = 0..N-1
+    plan_v_mps: tuple[float, ...]               # planned speeds, j = 0..N-1
+    plan_omega_radps: tuple[float, ...]         # planned turn rates, j = 0..N-1
     solve_ms: float                             # wall-clock of the solver call only
     iterations: int
     status: str                                 # solver's return status
@@ -168,6 +166,7 @@ class NmpcPlanner:
     """Receding-horizon planner for one scenario and one method (planner.method)."""
 
     def __init__(self, scenario: Scenario):
+        threads.use_one_thread()   # before the first nlpsol loads Ipopt's BLAS (services/threads.py)
         self.scenario = scenario
         pl = scenario.planner
         self.method = pl.method
@@ -217,7 +216,6 @@ class NmpcPlanner:
         # The not yet applied inputs of the last successful plan (the fallback).
         self._fallback_inputs: np.ndarray | None = None
         # Full predicted input sequence [v, omega, R_Mbps] (N x 3) of the last solve.
-        self.last_plan_inputs: np.ndarray | None = None
 
     def make_step(self, obs: Observation) -> PlannerOutput:
         """Solve the NMPC at the observed state and return u_0 and the plan."""
@@ -255,7 +253,6 @@ class NmpcPlanner:
         # that a plan never shows e.g. -1e-5 Mbps.
         rates_Mbps = (np.clip(inputs[:, 2], 0.0, self.rate_max_Gbps) * 1000.0
                       if self.rate_is_free else np.full(self.N, self.scenario.buffer.psi_Mbps))
-        self.last_plan_inputs = np.column_stack([inputs[:, 0], inputs[:, 1], rates_Mbps])
 
         if success:
             u0 = inputs[0]
@@ -286,6 +283,8 @@ class NmpcPlanner:
             plan_xy=tuple((float(x), float(y)) for x, y in xy),
             plan_buffer_Mb=tuple(float(v) for v in buffer_Mb),
             plan_rate_Mbps=tuple(float(v) for v in rates_Mbps),
+            plan_v_mps=tuple(float(v) for v in inputs[:, 0]),
+            plan_omega_radps=tuple(float(w) for w in inputs[:, 1]),
             solve_ms=solve_ms,
             iterations=iterations,
             status=status,
@@ -391,7 +390,7 @@ class NmpcPlanner:
     def _build_nlp(self) -> None:
         sc, pl = self.scenario, self.scenario.planner
         N, nu, dt, n_obs = self.N, self.nu, self.dt, self.n_obs
-        nxa, nuc = self.nxa, self.nuc
+        nxa = self.nxa
         self.n_w = N * self.n_stage + nxa
         n_p = _NZ + 3 + 2 * (N + 1) + 2 + _NOBS_PARAMS * n_obs
         w = ca.SX.sym("w", self.n_w)
@@ -506,7 +505,6 @@ class NmpcPlanner:
 
         g = ca.vertcat(*rows)
         self.n_g = g.shape[0]
-        n_con = self.n_g_block - nxa
         assert self.n_g == N * self.n_g_block + nxa
 
         # Row bounds: one stage block [gap, con] repeated, x_0's rows after stage 0's.
@@ -529,7 +527,6 @@ class NmpcPlanner:
         stage_rows[1:] += nxa
         self._g_stage_rows = stage_rows
         self._g_x0_rows = np.arange(at, at + nxa)
-        del n_con
 
         nlp = {"x": w, "p": p, "f": cost, "g": g}
         # E[gamma] in dB at a point for the obstacles of p at j = 0 (diagnostics, tests).

@@ -128,9 +128,12 @@ class RtiStep:
     so the step takes none.
     """
 
+    def variant(self, **hpipm_options) -> "RtiStep":
+        """The same QP with other HPIPM options (e.g. iter_max=1 to force failures)."""
+        return RtiStep(self._qp_data, {**self._hpipm_opts, **hpipm_options}, self._inf)
+
     def __init__(self, qp_data: ca.Function, hpipm_opts: dict, inf: float):
-        # Kept so that a variant (other HPIPM options) can be built from the same QP.
-        self.qp_data, self.hpipm_opts, self.inf = qp_data, dict(hpipm_opts), inf
+        self._qp_data, self._hpipm_opts, self._inf = qp_data, dict(hpipm_opts), inf
         h_sp = qp_data.sparsity_out(0)
         a_sp = qp_data.sparsity_out(3)
         opts = {"hpipm": hpipm_opts, "inf": inf, "error_on_fail": False, "print_problem": False,

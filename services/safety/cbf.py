@@ -127,15 +127,6 @@ INTERVENTION_TOLERANCE = 1e-6
 # afterwards, so a few 1e-9 of solver tolerance cannot break a bound).
 _ACCEPTED_STATUSES = ("Solved", "AlmostSolved")
 
-# Penalty per unit of violation (a signed distance in input space, m/s^2 and rad/s) in the
-# relaxed QP. It only has to exceed the multipliers of the quadratic cost (of order the
-# input ranges, a few units) for the L1 penalty to be exact: violation first, then nominal.
-RELAXATION_WEIGHT = 1e3
-
-# Rows with a smaller gradient norm are left out of the relaxed QP: no admissible input
-# changes them (e.g. v = 0 and the obstacle abeam), and dividing by ~0 would wreck scaling.
-_MIN_ROW_NORM = 1e-9
-
 # Candidate first commands: a GRID_POINTS x GRID_POINTS grid over the admissible box, and
 # SEGMENT_POINTS points on the segment from the nominal to the best safe candidate.
 GRID_POINTS = 9
@@ -210,9 +201,6 @@ class Conditions:
     """The CBF conditions as G u + c >= 0 in u = [a, omega]: rows of (1), then rows of (2)."""
     G: np.ndarray   # (2 n_obstacles, 2); the omega column of the rows of (2) is zero
     c: np.ndarray   # (2 n_obstacles,)
-
-    def satisfied(self, a: float, omega: float) -> bool:
-        return bool(np.all(self.G @ np.array([a, omega]) + self.c >= 0.0))
 
 
 class CbfFilter:
@@ -353,7 +341,7 @@ class CbfFilter:
         # the HOCBF-QP's answer (1)-(2), when it has one
         cond = self.conditions(obs)
         u_nom = np.array([(nominal.v_mps - v_prev) / self.dt, nominal.omega_radps])
-        qp_status, u = self._solve(cond, box, v_prev, u_nom, relaxed=False)
+        qp_status, u = self._solve(cond, box, v_prev, u_nom)
         if qp_status in _ACCEPTED_STATUSES:
             cands.append(box.clip(v_prev + float(u[0]) * self.dt, float(u[1])))
         # the first step of every backup from the current command (recursive feasibility)
@@ -366,7 +354,7 @@ class CbfFilter:
         gw = np.linspace(box.omega_lo, box.omega_hi, GRID_POINTS)
         cands += [(a, b) for a in gv for b in gw]
         cand = np.array(cands)
-        cost = self._cost(cand, v_prev, nominal)
+        cost = self._cost(cand, nominal)
         values, first = self.rollout(obs, cand[:, 0], cand[:, 1])
         H = self.horizon_steps
         ok = (first >= H).any(axis=1)
@@ -393,42 +381,25 @@ class CbfFilter:
         v, omega = box.clip(float(choice[0]), float(choice[1]))
         return self._output(nominal, box, v, omega, min_barrier, qp_ms, status, feasible)
 
-    def _cost(self, cand: np.ndarray, v_prev: float, nominal: Command) -> np.ndarray:
+    def _cost(self, cand: np.ndarray, nominal: Command) -> np.ndarray:
         """w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2, a = (v - v_prev)/dt."""
         da = (cand[:, 0] - nominal.v_mps) / self.dt
         dw = cand[:, 1] - nominal.omega_radps
         return self.weights[0] * da * da + self.weights[1] * dw * dw
 
     # ------------------------------------------------------------------ internals
-    def _solve(self, cond: Conditions, box: InputBox, v_prev: float, u_nom: np.ndarray,
-               relaxed: bool) -> tuple[str, np.ndarray]:
-        """The QP in u = [a, omega] with Clarabel (min 1/2 x'Px + q'x s.t. A x + s = b,
-        s >= 0, i.e. A x <= b).
-
-        relaxed=False: the hard QP of the module docstring.
-        relaxed=True (not used by make_step since the predictive ranking (4) replaced it):
-        the least-violating admissible input. Each condition row is scaled
-        to unit gradient (its value becomes a signed distance in input space) and gets a
-        slack sigma_i >= 0 with the exact L1 penalty RELAXATION_WEIGHT sigma_i; rows no
-        input can change are left out. Returns (status, u) with u finite or a NaN pair.
-        """
+    def _solve(self, cond: Conditions, box: InputBox, v_prev: float,
+               u_nom: np.ndarray) -> tuple[str, np.ndarray]:
+        """The hard QP of the module docstring in u = [a, omega], with Clarabel
+        (min 1/2 u'Pu + q'u s.t. A u + s = b, s >= 0, i.e. A u <= b).
+        Returns (status, u) with u finite or a NaN pair."""
         dt = self.dt
         G, c = cond.G, cond.c
-        if relaxed:
-            norms = np.hypot(G[:, 0], G[:, 1])
-            keep = norms > _MIN_ROW_NORM
-            G, c = G[keep] / norms[keep, None], c[keep] / norms[keep]
-        n_slack = len(c) if relaxed else 0
-        n_var = 2 + n_slack
-        P = sparse.diags(np.concatenate([2.0 * self.weights, np.zeros(n_slack)]), format="csc")
-        q = np.concatenate([-2.0 * self.weights * u_nom, np.full(n_slack, RELAXATION_WEIGHT)])
-        # G u + c >= 0  <=>  -G u (- sigma) <= c
-        rows = [np.hstack([-G, -np.eye(n_slack)]) if relaxed else -G]
+        P = sparse.diags(2.0 * self.weights, format="csc")
+        q = -2.0 * self.weights * u_nom
+        rows = [-G]                                    # G u + c >= 0  <=>  -G u <= c
         rhs = [c]
-        if relaxed:                                    # sigma >= 0
-            rows.append(np.hstack([np.zeros((n_slack, 2)), -np.eye(n_slack)]))
-            rhs.append(np.zeros(n_slack))
-        box_rows = np.zeros((4, n_var))
+        box_rows = np.zeros((4, 2))
         box_rows[0, 0], box_rows[1, 0], box_rows[2, 1], box_rows[3, 1] = 1.0, -1.0, 1.0, -1.0
         rows.append(box_rows)
         rhs.append(np.array([(box.v_hi - v_prev) / dt, -(box.v_lo - v_prev) / dt,

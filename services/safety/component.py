@@ -18,9 +18,8 @@ from __future__ import annotations
 
 from services import protocol as p
 from services.component import Component, Reaction
-from services.safety.cbf import CbfFilter
 from services.settings import Scenario
-from services.types import Command
+from services.types import Command, PlannedInputs
 
 
 def _toward(value: float, target: float, max_step: float) -> float:
@@ -30,20 +29,23 @@ def _toward(value: float, target: float, max_step: float) -> float:
 class SafetyComponent(Component):
     name = "safety"
 
+    contract = (Reaction("filter", ((p.WORLD_STATE, 0), (p.PLANNER_COMMAND, 0)),
+                         (p.SAFETY_COMMAND, p.SAFETY_STATS), "on_command",
+                         deadline=p.DEADLINE, optional=(p.PLANNER_COMMAND,)),)
+
     def __init__(self, scenario: Scenario):
+        # Imported here: reading the contract (services/dataflow.py) must not load Clarabel.
+        from services.safety.cbf import CbfFilter
         self.scenario = scenario
         self.filter = CbfFilter(scenario)
-        self.last_plan: dict | None = None   # the planner's previous command message
-        self.reactions = (Reaction("filter", ((p.WORLD_STATE, 0), (p.PLANNER_COMMAND, 0)),
-                                   (p.SAFETY_COMMAND, p.SAFETY_STATS), self.on_command,
-                                   deadline=p.DEADLINE, optional=(p.PLANNER_COMMAND,)),)
+        self.last_plan: PlannedInputs | None = None   # the planner's previous plan
 
     def fallback(self, last: Command) -> tuple[Command, str]:
         sc, dt = self.scenario, self.scenario.dt_s
         rb = sc.robot
         plan = self.last_plan
-        if plan and len(plan["plan_v_mps"]) > 1:
-            v, w, r = plan["plan_v_mps"][1], plan["plan_omega_radps"][1], plan["plan_rate_Mbps"][1]
+        if plan and len(plan.v_mps) > 1:
+            v, w, r = plan.v_mps[1], plan.omega_radps[1], plan.rate_Mbps[1]
             admissible = (rb.v_min_mps <= v <= rb.v_max_mps and abs(w) <= rb.omega_max_radps
                           and 0.0 <= r <= sc.channel.rate_max_Mbps
                           and abs(v - last.v_mps) <= rb.accel_max_mps2 * dt + 1e-9
@@ -59,15 +61,13 @@ class SafetyComponent(Component):
         obs = p.observation_of(inputs[p.WORLD_STATE])
         if p.PLANNER_COMMAND in inputs:
             nominal, source = p.command_of(inputs[p.PLANNER_COMMAND]), "planner"
-            self.last_plan = inputs[p.PLANNER_COMMAND]
+            self.last_plan = p.planned_inputs_of(inputs[p.PLANNER_COMMAND])
         else:
             nominal, source = self.fallback(obs.last_command)
             self.last_plan = None   # its next input is used; the one after is two steps old
         out = self.filter.make_step(obs, nominal)
-        return {
-            p.SAFETY_COMMAND: {**p.command_body(out.command), "intervened": bool(out.intervened),
-                               "feasible": bool(out.feasible), "nominal_source": source,
-                               # No obstacle: +inf, sent as the schema's largest finite value (JSON has no inf).
-                               "min_barrier_m2": min(float(out.min_barrier), 1e12)},
-            p.SAFETY_STATS: {"qp_ms": float(out.qp_ms), "status": str(out.status)[:200]},
-        }
+        return {p.SAFETY_COMMAND: p.safety_command_body(out, source),
+                p.SAFETY_STATS: p.safety_stats_body(out)}
+
+
+COMPONENT = SafetyComponent

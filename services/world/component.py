@@ -15,11 +15,12 @@ from services.world.core import WorldCore, WorldState
 class WorldComponent(Component):
     name = "world"
 
+    contract = (Reaction("state", ((p.TICK, 0), (p.SAFETY_COMMAND, -1), (p.CHANNEL_TX, -1)),
+                         (p.WORLD_STATE,), "on_tick"),)
+
     def __init__(self, scenario: Scenario):
         self.core = WorldCore(scenario)
         self.state: WorldState | None = None
-        self.reactions = (Reaction("state", ((p.TICK, 0), (p.SAFETY_COMMAND, -1), (p.CHANNEL_TX, -1)),
-                                   (p.WORLD_STATE,), self.on_tick),)
 
     def on_tick(self, step: int, inputs: dict) -> dict:
         if step == 0:
@@ -30,5 +31,8 @@ class WorldComponent(Component):
                                    f"{None if self.state is None else self.state.step}")
             command = p.command_of(inputs[p.SAFETY_COMMAND])
             self.state = self.core.advance(self.state, command,
-                                           inputs[p.CHANNEL_TX]["rate_sent_Mbps"])
+                                           p.tx_of(inputs[p.CHANNEL_TX]).rate_sent_Mbps)
         return {p.WORLD_STATE: p.world_state_body(self.state)}
+
+
+COMPONENT = WorldComponent

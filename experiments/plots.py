@@ -1,6 +1,6 @@
 """Figures of recorded runs, from their MCAP traces alone (the paper's Figs. 2, 3 and 4).
 
-    plot_directory(DIR) -> [PNG paths]          (or: python -m orchestrator.plots DIR)
+    plot_directory(DIR) -> [PNG paths]          (or: python -m experiments.plots DIR)
 
 ``DIR`` is one run directory or any directory holding run directories at any depth (a
 comparison of methods, a psi sweep, several seeds). Every ``trace.mcap`` below it is read
@@ -60,9 +60,9 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
 from services import protocol as p  # noqa: E402
-from services.settings import ChannelSettings, Scenario  # noqa: E402
+from services.settings import METHODS, ChannelSettings, Scenario  # noqa: E402
 
-METHOD_ORDER = ("proposed", "motion_baseline", "comm_baseline")
+METHOD_ORDER = METHODS
 METHOD_NAMES = {"proposed": "proposed", "motion_baseline": "motion baseline",
                 "comm_baseline": "communication baseline"}
 # Distinct on the viridis map (dark purple .. yellow) and in the line plots.
@@ -687,7 +687,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-    parser = argparse.ArgumentParser(prog="python -m orchestrator.plots",
+    parser = argparse.ArgumentParser(prog="python -m experiments.plots",
                                      description="Figures (PNG) of every trace.mcap below DIR, "
                                                  "written to DIR/figures/.")
     parser.add_argument("directory", type=Path)

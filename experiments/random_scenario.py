@@ -160,5 +160,5 @@ def write_data(seed: int, data: dict, path: Path) -> Scenario:
     scenario = Scenario.from_dict(data)   # the family only produces valid scenarios
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(to_toml(data, f"Random scenario, family seed {seed}: `cosim scenario random "
-                                  f"--seed {seed}`.\nDistribution: orchestrator/random_scenario.py."))
+                                  f"--seed {seed}`.\nDistribution: experiments/random_scenario.py."))
     return scenario

@@ -26,10 +26,6 @@ class Estimate:
     median: float
     std: float
 
-    @property
-    def half_width(self) -> float:
-        return (self.ci_high - self.ci_low) / 2.0
-
     def as_dict(self) -> dict:
         return {"n": self.n, "mean": self.mean, "ci_low": self.ci_low, "ci_high": self.ci_high,
                 "median": self.median, "std": self.std}

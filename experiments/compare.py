@@ -16,11 +16,10 @@ import math
 from pathlib import Path
 from typing import Sequence
 
-from orchestrator import stats
-from orchestrator.batch import RunSpec, execute
+from experiments import stats
+from experiments.batch import RunSpec
+from services.settings import BASELINES, METHODS
 
-METHODS = ("proposed", "motion_baseline", "comm_baseline")
-BASELINES = ("motion_baseline", "comm_baseline")
 POLICIES = ("report", "clip")
 
 # (summary field, label, unit, power policy it is read under)

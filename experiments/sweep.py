@@ -3,7 +3,7 @@
 ``--grid buffer.psi_Mbps=100,500,1000`` gives one axis; several ``--grid`` options make
 the product. Values are read as TOML (numbers, booleans, arrays in brackets) or bare
 strings. A run already done with the same scenario, overrides, seed and code version is
-not run again (orchestrator/batch.py), so an interrupted sweep resumes.
+not run again (experiments/batch.py), so an interrupted sweep resumes.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import tomllib
 from pathlib import Path
 from typing import Sequence
 
-from orchestrator.batch import RunSpec
-from orchestrator.compare import CSV_FIELDS, _field
+from experiments.batch import RunSpec
+from experiments.compare import CSV_FIELDS, _field
 
 
 def parse_grid(text: str) -> tuple[str, list]:

@@ -17,9 +17,11 @@ import sys
 import time
 from pathlib import Path
 
+from cosim.trace_commands import (add_channel_trace_argument, add_trace_commands,
+                                  apply_channel_trace_option)
 from orchestrator.outputs import OutputError, check_output_dir, check_output_file
 from services import protocol as p
-from services.settings import ScenarioError
+from services.settings import METHODS, ScenarioError
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -77,11 +79,9 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
     parser.add_argument("--allow-unsafe-start", action="store_true",
                         help="run even if an obstacle's safety disc (safety.r_safe_m) covers the "
                              "start or the goal (refused by default: unsafe from step 0)")
-    from orchestrator.traces import add_channel_trace_argument
     add_channel_trace_argument(parser)
 
 
-METHODS = ("proposed", "motion_baseline", "comm_baseline")
 
 
 def _batch_args(parser: argparse.ArgumentParser, default_methods: list[str]) -> None:
@@ -101,7 +101,6 @@ def _overrides(args) -> list[tuple[str, object]]:
         out.append(("seed", args.seed))
     if args.psi_Mbps is not None:
         out.append(("buffer.psi_Mbps", args.psi_Mbps))
-    from orchestrator.traces import apply_channel_trace_option
     return apply_channel_trace_option(out, getattr(args, "channel_trace", None))
 
 
@@ -189,7 +188,7 @@ class _Progress:
 
 
 def _seeds(text: str) -> list[int]:
-    from orchestrator.batch import parse_seeds
+    from experiments.batch import parse_seeds
     try:
         return parse_seeds(text)
     except ValueError as exc:
@@ -198,7 +197,7 @@ def _seeds(text: str) -> list[int]:
 
 def _run_batch(command: str, specs, out: Path, progress: _Progress, **options) -> list[dict] | int:
     """Execute a batch; an interrupt becomes one line and EXIT_INTERRUPTED."""
-    from orchestrator.batch import BatchInterrupted, execute
+    from experiments.batch import BatchInterrupted, execute
     try:
         return execute(specs, on_done=progress, **options)
     except BatchInterrupted as exc:
@@ -213,7 +212,7 @@ def _run_batch(command: str, specs, out: Path, progress: _Progress, **options) -
 
 
 def cmd_compare(args) -> int:
-    from orchestrator import compare, random_scenario
+    from experiments import compare, random_scenario
     from orchestrator.scenario import build_scenario, load_scenario
     if (args.scenario is None) == (args.random_scenarios is None):
         print("cosim compare: give a SCENARIO file or --random-scenarios N (not both)", file=sys.stderr)
@@ -250,7 +249,7 @@ def cmd_compare(args) -> int:
             random_scenario.write_data(k, data, path)
             specs += compare.plan(str(path), seeds or [k], out, methods=args.methods, extra=overrides,
                                   label=f"random-{k}")
-        title_what = (f"{n} random scenarios (orchestrator/random_scenario.py), "
+        title_what = (f"{n} random scenarios (experiments/random_scenario.py), "
                       f"{'seeds ' + ','.join(map(str, seeds)) if seeds else 'one seed each'}")
     results = _run_batch("compare", specs, out, _Progress(len(specs), f"compare {name}"),
                          jobs=args.jobs)
@@ -268,7 +267,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_scenario_random(args) -> int:
-    from orchestrator import random_scenario
+    from experiments import random_scenario
     try:
         path = check_output_file(args.out, replace=args.force)
     except OutputError as exc:
@@ -284,7 +283,7 @@ def cmd_scenario_random(args) -> int:
 def cmd_sweep(args) -> int:
     import itertools
 
-    from orchestrator import sweep
+    from experiments import sweep
     from orchestrator.scenario import load_scenario
     try:
         grid = [sweep.parse_grid(g) for g in args.grid]
@@ -313,25 +312,8 @@ def cmd_sweep(args) -> int:
     return EXIT_RUN_FAILED if failed else EXIT_OK
 
 
-def cmd_trace_recover(args) -> int:
-    from orchestrator.recorder import recover
-    src = Path(args.file)
-    try:
-        if not src.is_file():
-            raise OutputError(f"{src}: no such file")
-        dst = check_output_file(Path(args.out) if args.out else src.with_suffix(".recovered.mcap"),
-                                replace=True)
-        counts = recover(src, dst)
-    except (OSError, ValueError) as exc:   # OutputError, not MCAP, unreadable
-        print(f"cosim trace recover: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    end = "the file ended cleanly" if counts["clean_end"] else f"stopped at a damaged tail ({counts['error']})"
-    print(f"wrote {dst}: {counts['messages']} messages, {counts['metadata']} metadata records; {end}")
-    return EXIT_OK
-
-
 def cmd_plot(args) -> int:
-    from orchestrator.plots import plot_directory
+    from experiments.plots import plot_directory
     directory = Path(args.directory)
     try:
         if not directory.is_dir():
@@ -439,25 +421,14 @@ def build_parser() -> argparse.ArgumentParser:
                               description="Draw a scenario in the spirit of the paper: base station on the "
                                           "boundary, a crossing start -> goal, 3-6 obstacles whose shadows "
                                           "lie on the reference path, goal in LOS at arrival. The "
-                                          "distribution is documented in orchestrator/random_scenario.py "
+                                          "distribution is documented in experiments/random_scenario.py "
                                           "and docs/scenarios.md.")
     rnd.add_argument("--seed", type=int, required=True, help="family seed (also the scenario's seed)")
     rnd.add_argument("--out", required=True, help="TOML file to write (refused if it exists)")
     rnd.add_argument("--force", action="store_true", help="replace an existing --out file")
     rnd.set_defaults(func=cmd_scenario_random)
 
-    from orchestrator.traces import add_trace_commands
-    trace = add_trace_commands(sub)
-    trace_sub = next(a for a in trace._actions if isinstance(a, argparse._SubParsersAction))
-    rec = trace_sub.add_parser(
-        "recover", help="rebuild a readable MCAP from a trace whose writer was killed",
-        description="A writer killed mid-run (SIGKILL, power loss) leaves an MCAP without its "
-                    "summary section that readers refuse. This copies every intact schema, "
-                    "channel, message and metadata record into a new, finished file.")
-    rec.add_argument("file", metavar="FILE", help="the damaged .mcap")
-    rec.add_argument("--out", help="the recovered file (default FILE with .recovered.mcap; "
-                                   "replaced if it exists)")
-    rec.set_defaults(func=cmd_trace_recover)
+    add_trace_commands(sub)
 
     service = sub.add_parser("service", help="serve one component (started by `cosim run`)",
                              add_help=False,

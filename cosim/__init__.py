@@ -1,0 +1,1 @@
+"""The `cosim` command line: parses, then calls down into experiments/ and orchestrator/."""

@@ -1,0 +1,195 @@
+"""Regenerate docs/protocol.md from the protocol itself: python docs/make_protocol_md.py
+
+The step table comes from the components' contracts (services/dataflow.py), the field
+tables from ``protocol.SCHEMAS``, so the document cannot drift from the code
+(tests/test_protocol.py checks that the file is what this script writes). The prose
+around them lives here.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from services import dataflow
+from services import protocol as p
+from services.registry import component_class
+
+INTRO = f"""# Protocol (version {p.PROTOCOL_VERSION})
+
+`services/protocol.py` owns the protocol: it is the only module that spells a key, its
+`SCHEMAS` table defines every field, and its codecs are the only translations between
+messages and the cores' types. This page is generated from it (`docs/make_protocol_md.py`;
+`tests/test_protocol.py` fails if the two differ).
+
+## Transport
+- Eclipse Zenoh 1.x. The orchestrator's session runs in **router** mode and listens on
+  `tcp/127.0.0.1:PORT` (a free port by default); each service runs in **client** mode
+  connected to that endpoint. Multicast scouting is off and nothing listens on another
+  interface. No separately installed router.
+- Payloads are msgpack maps (encoding `{p.ENCODING}`); a body's fields are in the order
+  of its table below.
+- Keys: `{p.ROOT}/<run_id>/<topic>`. A run id is {p.RUN_ID_RULE}; two runs with different
+  ids never share a key.
+
+## Run life cycle
+1. The orchestrator declares a queryable on `{p.ROOT}/<run_id>/orchestrator/config` that
+   replies with the run's resolved scenario (msgpack of the settings dict).
+2. Each service starts (`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT`),
+   queries the config, builds its core, subscribes to its inputs, and then declares the
+   liveliness token `{p.ROOT}/<run_id>/alive/<service>`.
+3. With all four tokens present, the orchestrator ticks step 0, 1, ... (below).
+4. At the end it publishes `{p.SHUTDOWN}`; the services undeclare their tokens and exit
+   (SIGTERM, then SIGKILL, for one that does not).
+
+A token that disappears during the run (the process died) or a step whose messages do not
+all arrive within `orchestrator.step_timeout_s` ends the run with an error naming the
+service and the step (exit code 1); the orchestrator then publishes `{p.FAULT}`.
+
+## One step k
+Every message carries the header `v` (protocol version), `step` (k) and `t_s` (k dt,
+simulated time). The messages of one step are produced in this order, each after the
+inputs it waits for (derived from the services' contracts, `services/dataflow.py`):
+"""
+
+MIDDLE = f"""
+An input `topic k-1` is the previous step's message (the world applies the filtered
+command and the rate sent in step k-1 to produce the state of step k). The planner does
+not use the measured link (its NMPC predicts the channel from the expected gain); it
+waits for it so that the order within a step is total, which makes every recording of a
+seed identical. In real-time mode (`cosim run --realtime`) the orchestrator publishes
+`{p.DEADLINE}` when the planner has not answered within `orchestrator.realtime_budget_ms`;
+the safety filter then answers with a fallback (`nominal_source`).
+
+The last step of a run (goal reached or time limit) is recorded whole, but its commands
+are never applied; summaries count the applied steps 0..K-1.
+
+## Determinism
+Only topics ending in `/stats` carry wall-clock figures (a test checks that no other
+schema has an `_ms` field). Every other message is a function of the scenario and the
+seed: the same scenario and seed give identical messages (topic, log time, payload),
+every time (`tests/test_lockstep.py`).
+
+## Validation
+`protocol.decode` rejects, with `ProtocolError`: bytes that are not msgpack; a message
+that is not a map; a missing or unknown field; a wrong type (a boolean is not a number);
+NaN or infinite numbers; values outside the schema's range; another protocol version; an
+unknown topic. A service counts rejections per topic (in its `bus/stats`) and never
+applies them; the orchestrator also rejects a message of another step than the current
+one and a duplicate.
+
+## Recording (MCAP)
+`DIR/trace.mcap` has one channel per key (topic = the full key `{p.ROOT}/<run_id>/<topic>`),
+message encoding `json` with a `jsonschema` schema per topic (the fields below: msgpack is
+not an MCAP well-known encoding, JSON is, so Foxglove and the `mcap` Python reader read it
+without a custom decoder). `log_time` and `publish_time` are the simulated time in
+nanoseconds. Metadata records: `scenario` (`toml`: the file as written, `resolved_json`:
+the settings after overrides), `versions` (package versions, protocol), `run` (run id,
+endpoint, command line). The writer flushes after every step.
+
+```python
+from orchestrator.recorder import read_messages, read_metadata
+for key, log_time_ns, message in read_messages("runs/x/trace.mcap"):
+    ...
+```
+
+## Fields
+Units are in the field names. Ranges are what `decode` accepts.
+"""
+
+#: What a field's name and range do not say.
+NOTES = {
+    "world/state.lost_Mb": "cumulative",
+    "world/state.sent_Mb": "cumulative",
+    "world/state.last_command": "applied in step k-1; at k = 0: 0, 0, psi",
+    "world/state.obstacles": "true positions, nominal velocities",
+    "channel/link.path_gain_dB": "H_PL,dB (negative)",
+    "channel/link.fading_dB": "10 log10 |h|^2",
+    "planner/command.plan": "[x_m, y_m] for j = 0..N",
+    "planner/command.plan_v_mps": "j = 0..N-1",
+    "planner/command.plan_omega_radps": "j = 0..N-1",
+    "planner/command.plan_rate_Mbps": "j = 0..N-1",
+    "planner/command.plan_buffer_Mb": "j = 0..N",
+    "safety/command.nominal_source": "planner, previous_plan or brake",
+    "safety/command.min_barrier_m2": "min over obstacles of h = |p - p_o|^2 - r_safe^2; 1e12 "
+                                     "without obstacles",
+    "channel/tx.rate_max_power_Mbps": "R^P_max at the realised CNR",
+    "orchestrator/stats.cycle_ms": "tick to the step's last message",
+    "orchestrator/stats.wait_ms": "cycle minus the services' compute",
+    "orchestrator/stats.slack_ms": "real-time mode: deadline minus the arrival of "
+                                   "safety/command (negative: late)",
+    "orchestrator/fault.stop": "actuators stop (v = omega = 0, no transmission)",
+}
+
+
+def _number(x: float) -> str:
+    return "inf" if x == math.inf else "-inf" if x == -math.inf else f"{x:g}"
+
+
+def _spec(spec) -> str:
+    if isinstance(spec, p.Num):
+        if spec.lo == -math.inf and spec.hi == math.inf:
+            return "number"
+        return f"number in [{_number(spec.lo)}, {_number(spec.hi)}]"
+    if isinstance(spec, p.Int):
+        return f"integer in [{spec.lo}, {spec.hi:g}]" if spec.hi > 1e12 else \
+            f"integer in [{spec.lo}, {spec.hi}]"
+    if isinstance(spec, p.Bool):
+        return "boolean"
+    if isinstance(spec, p.Str):
+        return f"string (<= {spec.max_len} characters)"
+    if isinstance(spec, p.Obj):
+        return "{" + ", ".join(f"{k}: {_spec(v)}" for k, v in spec.fields.items()) + "}"
+    if isinstance(spec, p.List):
+        return f"list (<= {spec.max_len}) of {_spec(spec.item)}"
+    if isinstance(spec, p.Tuple):
+        return "[" + ", ".join(_spec(s) for s in spec.items) + "]"
+    raise TypeError(spec)   # pragma: no cover
+
+
+def _inputs_of(topic: str, cycle: dataflow.Cycle) -> str:
+    service = cycle.producer.get(topic)
+    if service is None:
+        return "-"
+    for reaction in component_class(service).contract:
+        if topic in reaction.outputs:
+            names = [t if off == 0 else f"{t} k{off:+d}".replace("+", "") for t, off in reaction.inputs]
+            if reaction.deadline:
+                names.append(f"or {reaction.deadline} (then without {', '.join(reaction.optional)})")
+            return ", ".join(names)
+    return "(all its reactions of the step)"   # bus/stats
+
+
+def render() -> str:
+    cycle = dataflow.cycle()
+    rows = ["| # | topic | producer | waits for |", "|---|---|---|---|"]
+    for i, topic in enumerate(cycle.order, 1):
+        rows.append(f"| {i} | `{topic}` | {cycle.producer.get(topic, 'orchestrator')} | "
+                    f"{_inputs_of(topic, cycle)} |")
+    rows.append(f"| - | `{p.ORCHESTRATOR_STATS}` | orchestrator | the whole step |")
+    fields = []
+    others = [t for t in p.SCHEMAS if t not in cycle.order]
+    for topic in (*cycle.order, *others):
+        schema = p.SCHEMAS[topic]
+        fields.append(f"\n### `{topic}`\n")
+        if not schema:
+            fields.append("Header only.\n")
+            continue
+        fields.append("| field | type | note |\n|---|---|---|")
+        for name, spec in schema.items():
+            note = NOTES.get(f"{topic}.{name}", "")
+            fields.append(f"| `{name}` | {_spec(spec).replace('|', chr(92) + '|')} | "
+                          f"{note.replace('|', chr(92) + '|')} |")
+    return INTRO + "\n" + "\n".join(rows) + "\n" + MIDDLE + "\n".join(fields) + "\n"
+
+
+PATH = Path(__file__).with_name("protocol.md")
+
+
+def main() -> None:
+    PATH.write_text(render())
+    print(f"wrote {PATH} ({len(p.SCHEMAS)} topics)")
+
+
+if __name__ == "__main__":
+    main()
