@@ -132,13 +132,12 @@ import numpy as np
 
 from services import threads
 from services.planner import solvers
+from services.planner.layout import NZ, DecisionLayout, ParameterLayout, RowLayout
 from services.settings import Scenario
 from services.types import Command, Observation
 
 _LN2 = math.log(2.0)
 _LN10_OVER_10 = math.log(10.0) / 10.0
-_NZ = 4                 # state z = [x, y, theta, L]
-_NOBS_PARAMS = 6        # per obstacle: x, y, vx, vy, blocking radius, active flag
 _SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is on the segment
 _RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
 
@@ -162,6 +161,86 @@ class PlannerOutput:
     success: bool
 
 
+@dataclass(frozen=True)
+class _Problem:
+    cost: object              # CasADi SX expressions in (w, p)
+    quad_cost: object         # the convex quadratic part (its Gauss-Newton Hessian is exact)
+    g: object                 # constraint rows (services/planner/layout.py RowLayout)
+    gn_residuals: list        # r_j with delta P_T,j ~ delta c exp(r_j)
+    gn_weights: list
+
+
+def _predicted_obstacles(obstacles, j: int, dt: float):
+    """Centres at stage j (constant velocity) and (blocking radius, active) of each slot."""
+    centres = [(ob[0] + ob[2] * j * dt, ob[1] + ob[3] * j * dt) for ob in obstacles]
+    params = [(ob[4], ob[5]) for ob in obstacles]
+    return centres, params
+
+
+def ipopt_options(pl) -> tuple[dict, dict]:
+    """Ipopt's options for the cold (first) and the warm-started solves of the NLP; the
+    values and why: benchmarks/NOTES.md "Planner solver settings"."""
+    ipopt_base = {
+        "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+        "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
+        "ipopt.hessian_approximation": "exact", "ipopt.linear_solver": "mumps",
+        # The NLP is scaled by hand (Gbps, Mb, W). Ipopt's gradient-based scaling would
+        # divide the objective by ~100 (the slack penalties have large gradients), so
+        # that the motion terms fall below the tolerance: more iterations, worse plans.
+        "ipopt.nlp_scaling_method": "none",
+        # Measured in closed loop (scenarios 1 and 2): the adaptive barrier update and
+        # an 'acceptable' exit (scaled error < 1e-2 for 3 iterations) cut the tail of
+        # the iteration counts (p90 ~40 -> ~18, no iteration-limit failures) at a
+        # median cost of one or two iterations. The warm start shifts the active set
+        # (a new stage at the end, an intervention of the safety filter), and with the
+        # monotone update and a tiny mu Ipopt crawls along the bounds.
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": pl.acceptable_iterations,
+        # Measured on scenario 2, seeds 1-3, two planners solving every observation of
+        # the same closed loop in turn: MUMPS without its permuting and numerical
+        # scaling, and no residual check of each linear solve, cut the median solve
+        # time by ~24 % at the same closed-loop energy (the KKT system is small and
+        # scaled by hand, see above).
+        "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
+        "ipopt.fast_step_computation": "yes",
+        # The multipliers of the parameters are not used: CasADi would spend a
+        # Jacobian evaluation on them after every solve (~4 % of a warm solve, paired).
+        "calc_lam_p": False,
+        "error_on_fail": False,
+    }
+    ipopt_warm = dict(ipopt_base)
+    ipopt_warm.update({
+        "ipopt.max_iter": pl.max_iterations,
+        "ipopt.warm_start_init_point": "yes",
+        "ipopt.mu_init": pl.warm_start_mu_init,
+        "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_bound_frac": 1e-6,
+        "ipopt.warm_start_slack_bound_push": 1e-6,
+        "ipopt.warm_start_slack_bound_frac": 1e-6,
+        "ipopt.warm_start_mult_bound_push": 1e-6,
+        # No floor under the adaptive barrier (Ipopt's mu_min stays 1e-11). A floor of
+        # 1e-6 cut the iterations on scenario 2 (20 seeds: 3 -> 2 at the median,
+        # 16 -> 13 at p99; median solve 5.4 -> 4.3 ms) at the same energy, but at
+        # psi = 1000 Mbps it led 12 of 20 seeds to worse paths (NLOS transmit steps
+        # 21.8 -> 28.2 on average, median total energy +8 %, mean +41 %), and it kept
+        # weakly active bounds off (the final buffer ~10 Mb below its limit).
+    })
+    return ipopt_base, ipopt_warm
+
+
+def hpipm_options() -> dict:
+    """HPIPM's options for the real-time iteration's QP (benchmarks/NOTES.md)."""
+    return {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
+             "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
+             "warm_start": False, "abs_form": 1}
+    # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
+    # back to Ipopt. Measured in the step form (before abs_form) on scenario 2,
+    # seeds 1-20: 6 QPs (all within the first 16 steps) hit the iteration limit,
+    # and even 300 iterations did not finish them; from mu0 = 1e4 the one replayed
+    # took 18 iterations (3 ms), where the Ipopt fallback took 57-108 ms (80-100
+    # iterations: the warm start that the QP failed from is a poor one). With
+    # abs_form no QP of seeds 1-60 needs it; it stays as the cheaper safety net.
+
+
 class NmpcPlanner:
     """Receding-horizon planner for one scenario and one method (planner.method)."""
 
@@ -178,16 +257,21 @@ class NmpcPlanner:
         self.has_buffer_constraints = self.method == "proposed"
         self.n_obs = len(scenario.obstacles)
         self.nu = 3 if self.rate_is_free else 2
-        # Slacks per stage block, in this order: power (u_j), buffer (L_{j+1}), collision.
-        self.n_slack = int(self.has_comm) + int(self.has_buffer_constraints) + int(self.n_obs > 0)
         self.solver_kind = pl.solver
-        self.nxa = _NZ + self.nu                 # augmented state [z_j, u_{j-1}]
-        self.nuc = self.nu + self.n_slack        # stage control [du_j, slacks_j]
-        self.n_stage = self.nxa + self.nuc
-        # Rows of one stage: gap (nxa), R_max_P, buffer, obstacles (the rate limits are
+        # Slacks of one stage: power (on u_j), buffer (on L_{j+1}), collision (on p_{j+1}).
+        slacks = (("power",) * self.has_comm + ("buffer",) * self.has_buffer_constraints
+                  + ("collision",) * (self.n_obs > 0))
+        self.layout = DecisionLayout(N=self.N, nu=self.nu, slacks=slacks)
+        self.params = ParameterLayout(N=self.N, n_obs=self.n_obs)
+        # Rows of one stage: gap (n_x), R_max_P, buffer (2), obstacles (the rate limits are
         # bounds on du_j, the input bounds are bounds on the state's copy of u_j).
-        self.n_g_block = (self.nxa + int(self.has_comm)
-                          + 2 * int(self.has_buffer_constraints) + self.n_obs)
+        self.rows = RowLayout(N=self.N, nx=self.layout.nx,
+                              n_block=(self.layout.nx + int(self.has_comm)
+                                       + 2 * int(self.has_buffer_constraints) + self.n_obs))
+        self.n_w, self.n_g = self.layout.n_w, self.rows.n_g
+        # Plan below the capacity: a rate zeroed by the deadband leaves up to
+        # rate_deadband_Mbps * dt more in the buffer than planned, every step.
+        self._buffer_cap_Mb = max(scenario.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
 
         ch, rb, buf = scenario.channel, scenario.robot, scenario.buffer
         self.psi_Gbps = buf.psi_Mbps / 1000.0
@@ -245,7 +329,7 @@ class NmpcPlanner:
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
                       and np.all(np.isfinite(lam_g)))
         success = success and finite
-        inputs, states = self._trajectory(w)
+        inputs, states = self.layout.trajectory(w)
         z0 = self._initial_state(obs)
         xy = np.vstack([z0[None, :2], states[:, :2]])
         buffer_Mb = np.concatenate([[z0[3]], states[:, 3]])
@@ -268,14 +352,11 @@ class NmpcPlanner:
             # Also after hitting the iteration limit: the iterate is usually close, and
             # continuing from it converges over the next steps; a cold restart would
             # need hundreds of iterations.
-            self._guess = (self._shift_primal(w), self._shift_lam_x(lam_x),
-                           self._shift_lam_g(lam_g))
+            self._guess = self._shifted_guess(w, lam_x, lam_g)
         elif self._guess is not None:
             # Other failures (restoration failed, NaN): the iterate may be anywhere; keep
             # shifting the previous start instead.
-            x_prev, lx_prev, lg_prev = self._guess
-            self._guess = (self._shift_primal(x_prev), self._shift_lam_x(lx_prev),
-                           self._shift_lam_g(lg_prev))
+            self._guess = self._shifted_guess(*self._guess)
 
         command = self._clipped_command(u0, obs)
         return PlannerOutput(
@@ -326,14 +407,6 @@ class NmpcPlanner:
                         qp_iterations + iterations)
             w = np.clip(w_new, lbx, ubx)
         return w, lam_x, lam_g, True, status, qp_iterations
-
-    def _trajectory(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inputs u_0..u_{N-1} (N x nu) and states z_1..z_N (N x 4) of a decision vector.
-
-        u_j and z_{j+1} are both read off x_{j+1} = [z_{j+1}, u_j]."""
-        blocks = w[:self.N * self.n_stage].reshape(self.N, self.n_stage)
-        x_next = np.vstack([blocks[1:, :self.nxa], w[None, self.N * self.n_stage:]])
-        return x_next[:, _NZ:_NZ + self.nu], x_next[:, :_NZ]
 
     # ------------------------------------------------------------------ reference
     def reference_positions(self, t_s: float) -> np.ndarray:
@@ -388,198 +461,27 @@ class NmpcPlanner:
 
     # ------------------------------------------------------------------ NLP
     def _build_nlp(self) -> None:
-        sc, pl = self.scenario, self.scenario.planner
-        N, nu, dt, n_obs = self.N, self.nu, self.dt, self.n_obs
-        nxa = self.nxa
-        self.n_w = N * self.n_stage + nxa
-        n_p = _NZ + 3 + 2 * (N + 1) + 2 + _NOBS_PARAMS * n_obs
-        w = ca.SX.sym("w", self.n_w)
-        p = ca.SX.sym("p", n_p)
-
-        # Stage-structured layout (what HPIPM's structure detection reads): decision vector
-        # w = [x_0, c_0, x_1, c_1, ..., x_{N-1}, c_{N-1}, x_N] with the state
-        # x_j = [z_j, u_{j-1}] (the previous input rides along) and the control
-        # c_j = [du_j, slacks_j]: the input applied at stage j is u_j = u_{j-1} + du_j.
-        # So the rate limits |u_j - u_{j-1}| <= a dt are bounds on du_j and the input
-        # bounds are bounds on the copy of u_j in x_{j+1}: no constraint rows for either
-        # (measured: 3 fewer rows and slacks per stage in Ipopt's KKT system, the same
-        # optimum). x_0 is a variable fixed by equality rows. Constraint rows: per stage
-        # [gap_j (nxa), con_j], with the rows x_0 = (z_k, u_prev) appended to con_0;
-        # gap_j = F(x_j, c_j) - x_{j+1}. The buffer and obstacle rows on z_{j+1} are
-        # written through f(z_j, u_j), so every row of stage j depends on (x_j, c_j) only.
-        # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.
-        z_init = p[0:_NZ]
-        u_prev = p[_NZ:_NZ + 3]
-        off = _NZ + 3
-        ref = ca.reshape(p[off:off + 2 * (N + 1)], 2, N + 1)
-        off += 2 * (N + 1)
-        goal = p[off:off + 2]
-        off += 2
-        obstacles = [p[off + _NOBS_PARAMS * o: off + _NOBS_PARAMS * (o + 1)] for o in range(n_obs)]
-
-        def state(j):
-            return w[j * self.n_stage: j * self.n_stage + nxa]
-
-        def control(j):
-            return w[j * self.n_stage + nxa:(j + 1) * self.n_stage]
-
-        def full_input(u):  # R is a constant psi for the fixed-rate methods
-            return u if self.rate_is_free else ca.vertcat(u, self.psi_Gbps)
-
-        def obstacles_at(j):
-            centres = [(ob[0] + ob[2] * j * dt, ob[1] + ob[3] * j * dt) for ob in obstacles]
-            params = [(ob[4], ob[5]) for ob in obstacles]
-            return centres, params
-
-        W = np.array(pl.input_weights)[:nu]
-        Wa = np.array(pl.input_rate_weights)[:nu]
-        Q, QN = np.array(pl.reference_weights), np.array(pl.reference_terminal_weights)
-        Qg, QgN = np.array(pl.goal_weights), np.array(pl.goal_terminal_weights)
-        r_safe2 = (sc.safety.r_safe_m + pl.collision_margin_m) ** 2
-        psi_Mbps = sc.buffer.psi_Mbps
-        # Plan below the capacity: a rate zeroed by the deadband leaves up to
-        # rate_deadband_Mbps * dt more in the buffer than planned, every step.
-        L_max = max(sc.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
-        c_pow, bandwidth_GHz = self._power_constants()
-
-        def position_cost(pos, j, q_ref, q_goal):
-            e_ref = pos - ref[:, j]
-            e_goal = pos - goal
-            return (q_ref[0] * e_ref[0] ** 2 + q_ref[1] * e_ref[1] ** 2
-                    + q_goal[0] * e_goal[0] ** 2 + q_goal[1] * e_goal[1] ** 2)
-
-        quad_cost = 0          # the convex quadratic part (Gauss-Newton Hessian exact)
-        other_cost = 0         # power and slack terms
-        gn_residuals = []      # r_j with delta P_T,j ~ delta c exp(r_j) (for the GN Hessian)
-        gn_weights = []
-        rows = []
-        for j in range(N):
-            x, uc = state(j), control(j)
-            z, u_before = x[0:_NZ], x[_NZ:]
-            du = uc[0:nu]
-            u = u_before + du
-            slacks = uc[nu:]
-            v, omega = u[0], u[1]
-            rate = full_input(u)[2]
-            pos = z[0:2]
-
-            # Stage cost l_u + l_z + l_g (+ delta P_T) at j, l_a between u_{j-1} and u_j.
-            quad_cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
-            if j >= 1:
-                quad_cost += ca.sum1(Wa * du ** 2)
-
-            # Dynamics f(z_j, u_j), and the gap row of the augmented state.
-            f = ca.vertcat(z[0] + v * ca.cos(z[2]) * dt,
-                           z[1] + v * ca.sin(z[2]) * dt,
-                           z[2] + omega * dt,
-                           z[3] + (psi_Mbps - 1000.0 * rate) * dt)
-            rows.append(ca.vertcat(f, u) - state(j + 1))
-
-            k = 0
-            if self.has_comm:
-                centres, params = obstacles_at(j)
-                cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
-                other_cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
-                gn_residuals.append(_LN2 * rate / bandwidth_GHz - _LN10_OVER_10 * cnr_dB)
-                gn_weights.append(pl.power_weight * c_pow)
-                s_pow = slacks[k]; k += 1
-                rows.append(rate - self._rate_max_power_Gbps(cnr_dB) - s_pow)   # <= 0
-                other_cost += pl.power_slack_weight * s_pow
-            if self.has_buffer_constraints:
-                s_buf = slacks[k]; k += 1
-                rows.append(f[3] + s_buf)          # >= 0
-                rows.append(f[3] - s_buf)          # <= L_max
-                other_cost += pl.slack_weight * s_buf
-            if n_obs > 0:
-                s_col = slacks[k]; k += 1
-                centres, _ = obstacles_at(j + 1)
-                for (cx, cy), ob in zip(centres, obstacles):
-                    # active = 0 (padding) turns the row into s_col >= 0.
-                    d2 = (f[0] - cx) ** 2 + (f[1] - cy) ** 2
-                    rows.append(ob[5] * (d2 - r_safe2) + s_col)   # >= 0
-                other_cost += pl.collision_slack_weight * s_col
-            if j == 0:
-                rows.append(x - ca.vertcat(z_init, u_prev[:nu]))   # x_0 fixed
-        quad_cost += position_cost(state(N)[0:2], N, QN, QgN)
-        cost = quad_cost + other_cost
-
-        g = ca.vertcat(*rows)
-        self.n_g = g.shape[0]
-        assert self.n_g == N * self.n_g_block + nxa
-
-        # Row bounds: one stage block [gap, con] repeated, x_0's rows after stage 0's.
-        inf = np.inf
-        lbg_block = [0.0] * nxa
-        ubg_block = [0.0] * nxa
-        if self.has_comm:
-            lbg_block += [-inf]; ubg_block += [0.0]
-        if self.has_buffer_constraints:
-            lbg_block += [0.0, -inf]; ubg_block += [inf, L_max]
-        lbg_block += [0.0] * n_obs; ubg_block += [inf] * n_obs
-        lbg = np.tile(lbg_block, N)
-        ubg = np.tile(ubg_block, N)
-        at = self.n_g_block
-        self._lbg = np.concatenate([lbg[:at], np.zeros(nxa), lbg[at:]])
-        self._ubg = np.concatenate([ubg[:at], np.zeros(nxa), ubg[at:]])
-        self._equality_rows = [bool(lo == hi) for lo, hi in zip(self._lbg, self._ubg)]
-        # Row indices: stage j's [gap, con] block, and x_0's rows.
-        stage_rows = np.arange(N * self.n_g_block).reshape(N, self.n_g_block)
-        stage_rows[1:] += nxa
-        self._g_stage_rows = stage_rows
-        self._g_x0_rows = np.arange(at, at + nxa)
-
-        nlp = {"x": w, "p": p, "f": cost, "g": g}
+        """The problem, its row bounds and the solvers for it, once per planner."""
+        w = ca.SX.sym("w", self.layout.n_w)
+        p = ca.SX.sym("p", self.params.n_p)
+        problem = self._problem(w, p)
+        self._lbg, self._ubg = self.rows.bounds(*self._row_bounds())
+        nlp = {"x": w, "p": p, "f": problem.cost, "g": problem.g}
         # E[gamma] in dB at a point for the obstacles of p at j = 0 (diagnostics, tests).
         px, py = ca.SX.sym("x"), ca.SX.sym("y")
-        centres, params_o = obstacles_at(0)
+        obstacles = [self.params.obstacle(p, o) for o in range(self.n_obs)]
+        centres, params_o = _predicted_obstacles(obstacles, 0, self.dt)
         self._cnr_fun = ca.Function("expected_cnr_dB", [px, py, p],
                                     [self._expected_cnr_dB(px, py, centres, params_o)])
+        self._build_solvers(nlp, problem, w, p)
 
+    def _build_solvers(self, nlp: dict, problem: "_Problem", w, p) -> None:
+        """Ipopt (cold and warm) for the NLP; for 'sqp_rti' also the Gauss-Newton QP step."""
+        pl = self.scenario.planner
         jit = pl.jit
-        ipopt_base = {
-            "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
-            "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
-            "ipopt.hessian_approximation": "exact", "ipopt.linear_solver": "mumps",
-            # The NLP is scaled by hand (Gbps, Mb, W). Ipopt's gradient-based scaling would
-            # divide the objective by ~100 (the slack penalties have large gradients), so
-            # that the motion terms fall below the tolerance: more iterations, worse plans.
-            "ipopt.nlp_scaling_method": "none",
-            # Measured in closed loop (scenarios 1 and 2): the adaptive barrier update and
-            # an 'acceptable' exit (scaled error < 1e-2 for 3 iterations) cut the tail of
-            # the iteration counts (p90 ~40 -> ~18, no iteration-limit failures) at a
-            # median cost of one or two iterations. The warm start shifts the active set
-            # (a new stage at the end, an intervention of the safety filter), and with the
-            # monotone update and a tiny mu Ipopt crawls along the bounds.
-            "ipopt.mu_strategy": "adaptive",
-            "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": pl.acceptable_iterations,
-            # Measured on scenario 2, seeds 1-3, two planners solving every observation of
-            # the same closed loop in turn: MUMPS without its permuting and numerical
-            # scaling, and no residual check of each linear solve, cut the median solve
-            # time by ~24 % at the same closed-loop energy (the KKT system is small and
-            # scaled by hand, see above).
-            "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
-            "ipopt.fast_step_computation": "yes",
-            # The multipliers of the parameters are not used: CasADi would spend a
-            # Jacobian evaluation on them after every solve (~4 % of a warm solve, paired).
-            "calc_lam_p": False,
-            "error_on_fail": False,
-        }
-        ipopt_warm = dict(ipopt_base)
-        ipopt_warm.update({
-            "ipopt.max_iter": pl.max_iterations,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_init": pl.warm_start_mu_init,
-            "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_bound_frac": 1e-6,
-            "ipopt.warm_start_slack_bound_push": 1e-6,
-            "ipopt.warm_start_slack_bound_frac": 1e-6,
-            "ipopt.warm_start_mult_bound_push": 1e-6,
-            # No floor under the adaptive barrier (Ipopt's mu_min stays 1e-11). A floor of
-            # 1e-6 cut the iterations on scenario 2 (20 seeds: 3 -> 2 at the median,
-            # 16 -> 13 at p99; median solve 5.4 -> 4.3 ms) at the same energy, but at
-            # psi = 1000 Mbps it led 12 of 20 seeds to worse paths (NLOS transmit steps
-            # 21.8 -> 28.2 on average, median total energy +8 %, mean +41 %), and it kept
-            # weakly active bounds off (the final buffer ~10 Mb below its limit).
-        })
+        ipopt_base, ipopt_warm = ipopt_options(pl)
+        cost, quad_cost, g = problem.cost, problem.quad_cost, problem.g
+        gn_residuals, gn_weights = problem.gn_residuals, problem.gn_weights
         if jit:
             # The oracle's derivative functions (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g,
             # nlp_hess_l) as C, compiled once per problem (cached by the hash of the code).
@@ -631,19 +533,129 @@ class NmpcPlanner:
             # with a tight solve to 1.3e-3 (median; the step form: 8e-5), inside what the
             # NLP tolerance allows anyway. ('speed_abs' itself, with its 1e-8 exit, needed
             # 1.5x the time.)
-            hpipm = {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
-                     "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
-                     "warm_start": False, "abs_form": 1}
-            # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
-            # back to Ipopt. Measured in the step form (before abs_form) on scenario 2,
-            # seeds 1-20: 6 QPs (all within the first 16 steps) hit the iteration limit,
-            # and even 300 iterations did not finish them; from mu0 = 1e4 the one replayed
-            # took 18 iterations (3 ms), where the Ipopt fallback took 57-108 ms (80-100
-            # iterations: the warm start that the QP failed from is a poor one). With
-            # abs_form no QP of seeds 1-60 needs it; it stays as the cheaper safety net.
+            hpipm = hpipm_options()
             self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
                                   solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
 
+
+    def _problem(self, w, p) -> "_Problem":
+        """The NLP of the module docstring in the symbols w (decision) and p (parameters)."""
+        sc, pl = self.scenario, self.scenario.planner
+        N, nu, dt, n_obs = self.N, self.nu, self.dt, self.n_obs
+        lay, par = self.layout, self.params
+        # Stage-structured layout (services/planner/layout.py): decision vector
+        # w = [x_0, c_0, x_1, c_1, ..., x_{N-1}, c_{N-1}, x_N] with the state
+        # x_j = [z_j, u_{j-1}] (the previous input rides along) and the control
+        # c_j = [du_j, slacks_j]: the input applied at stage j is u_j = u_{j-1} + du_j.
+        # So the rate limits |u_j - u_{j-1}| <= a dt are bounds on du_j and the input
+        # bounds are bounds on the copy of u_j in x_{j+1}: no constraint rows for either
+        # (measured: 3 fewer rows and slacks per stage in Ipopt's KKT system, the same
+        # optimum). x_0 is a variable fixed by equality rows. Constraint rows: per stage
+        # [gap_j (nxa), con_j], with the rows x_0 = (z_k, u_prev) appended to con_0;
+        # gap_j = F(x_j, c_j) - x_{j+1}. The buffer and obstacle rows on z_{j+1} are
+        # written through f(z_j, u_j), so every row of stage j depends on (x_j, c_j) only.
+        # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.
+        z_init, u_prev = par.z_init(p), par.previous_input(p)
+        ref, goal = par.reference(p, ca.reshape), par.goal(p)
+        obstacles = [par.obstacle(p, o) for o in range(n_obs)]
+
+        def state(j):
+            return lay.state(w, j)
+
+        def control(j):
+            return lay.control(w, j)
+
+        def full_input(u):  # R is a constant psi for the fixed-rate methods
+            return u if self.rate_is_free else ca.vertcat(u, self.psi_Gbps)
+
+        def obstacles_at(j):
+            return _predicted_obstacles(obstacles, j, dt)
+
+        W = np.array(pl.input_weights)[:nu]
+        Wa = np.array(pl.input_rate_weights)[:nu]
+        Q, QN = np.array(pl.reference_weights), np.array(pl.reference_terminal_weights)
+        Qg, QgN = np.array(pl.goal_weights), np.array(pl.goal_terminal_weights)
+        r_safe2 = (sc.safety.r_safe_m + pl.collision_margin_m) ** 2
+        psi_Mbps = sc.buffer.psi_Mbps
+        c_pow, bandwidth_GHz = self._power_constants()
+
+        def position_cost(pos, j, q_ref, q_goal):
+            e_ref = pos - ref[:, j]
+            e_goal = pos - goal
+            return (q_ref[0] * e_ref[0] ** 2 + q_ref[1] * e_ref[1] ** 2
+                    + q_goal[0] * e_goal[0] ** 2 + q_goal[1] * e_goal[1] ** 2)
+
+        quad_cost = 0          # the convex quadratic part (Gauss-Newton Hessian exact)
+        other_cost = 0         # power and slack terms
+        gn_residuals = []      # r_j with delta P_T,j ~ delta c exp(r_j) (for the GN Hessian)
+        gn_weights = []
+        rows = []
+        for j in range(N):
+            x, uc = state(j), control(j)
+            z, u_before = lay.z(x), lay.previous_input(x)
+            du = lay.increment(uc)
+            u = u_before + du
+            v, omega = u[0], u[1]
+            rate = full_input(u)[2]
+            pos = z[0:2]
+
+            # Stage cost l_u + l_z + l_g (+ delta P_T) at j, l_a between u_{j-1} and u_j.
+            quad_cost += ca.sum1(W * u ** 2) + position_cost(pos, j, Q, Qg)
+            if j >= 1:
+                quad_cost += ca.sum1(Wa * du ** 2)
+
+            # Dynamics f(z_j, u_j), and the gap row of the augmented state.
+            f = ca.vertcat(z[0] + v * ca.cos(z[2]) * dt,
+                           z[1] + v * ca.sin(z[2]) * dt,
+                           z[2] + omega * dt,
+                           z[3] + (psi_Mbps - 1000.0 * rate) * dt)
+            rows.append(ca.vertcat(f, u) - state(j + 1))
+
+            if self.has_comm:
+                centres, params = obstacles_at(j)
+                cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
+                other_cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                gn_residuals.append(_LN2 * rate / bandwidth_GHz - _LN10_OVER_10 * cnr_dB)
+                gn_weights.append(pl.power_weight * c_pow)
+                s_pow = lay.slack(uc, "power")
+                rows.append(rate - self._rate_max_power_Gbps(cnr_dB) - s_pow)   # <= 0
+                other_cost += pl.power_slack_weight * s_pow
+            if self.has_buffer_constraints:
+                s_buf = lay.slack(uc, "buffer")
+                rows.append(f[3] + s_buf)          # >= 0
+                rows.append(f[3] - s_buf)          # <= L_max - m_L
+                other_cost += pl.slack_weight * s_buf
+            if n_obs > 0:
+                s_col = lay.slack(uc, "collision")
+                centres, _ = obstacles_at(j + 1)
+                for (cx, cy), ob in zip(centres, obstacles):
+                    # active = 0 (padding) turns the row into s_col >= 0.
+                    d2 = (f[0] - cx) ** 2 + (f[1] - cy) ** 2
+                    rows.append(ob[5] * (d2 - r_safe2) + s_col)   # >= 0
+                other_cost += pl.collision_slack_weight * s_col
+            if j == 0:
+                rows.append(x - ca.vertcat(z_init, u_prev[:nu]))   # x_0 fixed
+        quad_cost += position_cost(state(N)[0:2], N, QN, QgN)
+        cost = quad_cost + other_cost
+
+        g = ca.vertcat(*rows)
+        assert g.shape[0] == self.rows.n_g
+        return _Problem(cost=cost, quad_cost=quad_cost, g=g, gn_residuals=gn_residuals,
+                        gn_weights=gn_weights)
+
+
+    def _row_bounds(self) -> tuple[list, list]:
+        """Bounds of one stage's rows [gap (= 0), R - R_max_P - s_P <= 0, L + s_L >= 0,
+        L - s_L <= L_max - m_L, collision rows >= 0]."""
+        inf = np.inf
+        lbg_block = [0.0] * self.layout.nx
+        ubg_block = [0.0] * self.layout.nx
+        if self.has_comm:
+            lbg_block += [-inf]; ubg_block += [0.0]
+        if self.has_buffer_constraints:
+            lbg_block += [0.0, -inf]; ubg_block += [inf, self._buffer_cap_Mb]
+        lbg_block += [0.0] * self.n_obs; ubg_block += [inf] * self.n_obs
+        return lbg_block, ubg_block
 
     # ------------------------------------------------------------------ numeric inputs
     def _initial_state(self, obs: Observation) -> np.ndarray:
@@ -654,8 +666,6 @@ class NmpcPlanner:
         return np.array([lc.v_mps, lc.omega_radps, lc.rate_Mbps / 1000.0])
 
     def _parameters(self, obs: Observation) -> np.ndarray:
-        parts = [self._initial_state(obs), self._previous_input(obs),
-                 self.reference_positions(obs.t_s).ravel(), self._goal]
         pl = self.scenario.planner
         margin = pl.blocking_margin_m + (pl.rti_extra_blocking_margin_m
                                          if self.solver_kind == "sqp_rti" else 0.0)
@@ -672,8 +682,8 @@ class NmpcPlanner:
                                       ob.radius_m + margin, 1.0])
             else:
                 obstacle_rows.append([obs.pose.x_m + 1e3, obs.pose.y_m, 0.0, 0.0, 0.0, 0.0])
-        parts.append(np.array(obstacle_rows, dtype=float).ravel())
-        return np.concatenate(parts)
+        return self.params.pack(self._initial_state(obs), self._previous_input(obs),
+                                self.reference_positions(obs.t_s), self._goal, obstacle_rows)
 
     def _variable_bounds(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         x_min, x_max, y_min, y_max = self.scenario.workspace
@@ -685,22 +695,18 @@ class NmpcPlanner:
             v_prev = abs(obs.last_command.v_mps)
             widen = outside + v_prev * self.dt + v_prev ** 2 / (2 * self.scenario.robot.accel_max_mps2)
             x_min, x_max, y_min, y_max = x_min - widen, x_max + widen, y_min - widen, y_max + widen
-        inf = np.inf
-        x_free = [-inf] * self.nxa
+        inf, n_slack = np.inf, len(self.layout.slacks)
         # x_j = [z_j, u_{j-1}]: the workspace and the input bounds; c_j = [du_j, slacks_j]:
         # the rate limits and s >= 0.
         x_lo = [x_min, y_min, -inf, -inf] + list(self.input_lo[:self.nu])
         x_hi = [x_max, y_max, inf, inf] + list(self.input_hi[:self.nu])
-        u_lo = list(-self.input_step[:self.nu]) + [0.0] * self.n_slack
-        u_hi = list(self.input_step[:self.nu]) + [inf] * self.n_slack
-        # x_0 is fixed by its equality rows; x_1..x_N are in the workspace.
-        lo = np.concatenate([x_free, u_lo, np.tile(x_lo + u_lo, self.N - 1), x_lo])
-        hi = np.concatenate([[inf] * self.nxa, u_hi, np.tile(x_hi + u_hi, self.N - 1), x_hi])
-        return lo, hi
+        c_lo = list(-self.input_step[:self.nu]) + [0.0] * n_slack
+        c_hi = list(self.input_step[:self.nu]) + [inf] * n_slack
+        return self.layout.bounds(x_lo, x_hi, c_lo, c_hi)
 
     def _rollout(self, z0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States z_1..z_N for an input sequence (numpy twin of f)."""
-        states = np.empty((len(inputs), _NZ))
+        states = np.empty((len(inputs), NZ))
         z = z0.copy()
         psi = self.scenario.buffer.psi_Mbps
         for j, u in enumerate(inputs):
@@ -737,46 +743,15 @@ class NmpcPlanner:
             inputs[j] = u[:self.nu]
             z = self._rollout(z, inputs[j:j + 1])[0]
         z0 = self._initial_state(obs)
-        return self._stack(z0, self._previous_input(obs)[:self.nu], inputs,
-                           self._rollout(z0, inputs))
+        return self.layout.stack(z0, self._previous_input(obs)[:self.nu], inputs,
+                                 self._rollout(z0, inputs))
 
-    def _stack(self, z0, u_prev0, inputs, states) -> np.ndarray:
-        """Decision vector of inputs u_0..u_{N-1}, states z_1..z_N (slacks 0) from z0."""
-        u_prev = np.vstack([u_prev0[None, :], inputs[:-1]])
-        zs = np.vstack([z0[None, :], states[:-1]])
-        blocks = np.hstack([zs, u_prev, inputs - u_prev, np.zeros((self.N, self.n_slack))])
-        last = np.concatenate([states[-1], inputs[-1]])
-        return np.concatenate([blocks.ravel(), last])
-
-    def _shift_primal(self, w: np.ndarray) -> np.ndarray:
-        """Drop stage 0, repeat the last input (du = 0) and extend the state by one step of f."""
-        n = self.N * self.n_stage
-        blocks = w[:n].reshape(self.N, self.n_stage)
-        x_last = w[n:]
-        shifted = np.vstack([blocks[1:], blocks[-1:]])
-        shifted[-1, :self.nxa] = x_last
-        shifted[-1, self.nxa:self.nxa + self.nu] = 0.0
-        u_last = x_last[_NZ:_NZ + self.nu]
-        z_new = self._rollout(x_last[:_NZ], u_last[None, :])[0]
-        return np.concatenate([shifted.ravel(), z_new, u_last])
-
-    def _shift_lam_x(self, lam: np.ndarray) -> np.ndarray:
-        n = self.N * self.n_stage
-        blocks = lam[:n].reshape(self.N, self.n_stage)
-        shifted = np.vstack([blocks[1:], blocks[-1:]])
-        shifted[-1, :self.nxa] = lam[n:]
-        shifted[0, :self.nxa] = 0.0        # x_0 has no bounds
-        return np.concatenate([shifted.ravel(), lam[n:]])
-
-    def _shift_lam_g(self, lam: np.ndarray) -> np.ndarray:
-        """Stage blocks shifted; x_0's rows take minus the old gap_0 multipliers (the
-        co-state of z_1, which becomes z_0)."""
-        out = np.empty_like(lam)
-        rows = self._g_stage_rows
-        out[rows[:-1].ravel()] = lam[rows[1:].ravel()]
-        out[rows[-1]] = lam[rows[-1]]
-        out[self._g_x0_rows] = -lam[rows[0, :self.nxa]]
-        return out
+    def _shifted_guess(self, w, lam_x, lam_g):
+        """The next step's primal-dual start: every block one stage earlier (services/
+        planner/layout.py), the last input repeated and the state extended by f."""
+        step = lambda z, u: self._rollout(z, u[None, :])[0]  # noqa: E731
+        return (self.layout.shift_primal(w, step), self.layout.shift_bound_multipliers(lam_x),
+                self.rows.shift_multipliers(lam_g))
 
     def _braking_input(self, obs: Observation) -> np.ndarray:
         """Decelerate and stop turning as fast as allowed; keep the previous rate."""
