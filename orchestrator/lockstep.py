@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -415,8 +415,20 @@ class Lockstep:
                 (ready.add if present else ready.discard)(name)
 
     def _step(self, session: zenoh.Session, inbox: queue.Queue, step: int) -> dict[str, dict]:
-        sc = self.scenario
-        orch = sc.orchestrator
+        """One step k: tick, then take the step's messages as they come until every
+        producer has answered (or the step times out); returns them by topic, with the
+        orchestrator's stats of the step."""
+        st = self._begin_step(session, step)
+        while st.pending:
+            self._watch_clock(session, st)
+            event = self._next_event(inbox, st)
+            if event is not None:
+                self._take(event, st)
+        return self._end_step(session, st)
+
+    def _begin_step(self, session: zenoh.Session, step: int) -> "_StepState":
+        """Pace (real-time mode), hold the recorder, publish the tick."""
+        sc, orch = self.scenario, self.scenario.orchestrator
         t_s = step * sc.dt_s
         realtime_deadline = None
         if orch.realtime:
@@ -429,109 +441,139 @@ class Lockstep:
         t0 = time.perf_counter()
         # The previous step's recording waits while this loop is busy: from the tick to
         # channel/link it handles world/state and channel/link back to back; from then on
-        # it mostly waits for the planner, and the writer thread can have the GIL then.
-        # Measured (benchmarks/run_split.py --repeat 3, twice each way): orchestrator
-        # overhead median 0.68-0.72 ms against 0.78-0.83 ms, p90 1.5-1.6 against 1.9-2.0.
+        # it mostly waits for the planner, and the writer thread can have the GIL then
+        # (measured: benchmarks/NOTES.md "Recording").
         if self._recorder is not None:
             self._recorder.hold()
         self._publish(session, p.TICK, p.make(p.TICK, step, t_s, {}))
-        pending = {p.TICK, *self.cycle.producer}
-        produced: dict[str, dict] = {}
-        safety_arrival = None
-        # The orchestrator's own work this step (tick, decode, checks), not its waiting.
-        overhead = time.perf_counter() - t0
-        deadline = t0 + orch.step_timeout_s
-        warn_at = t0 + orch.step_warn_s
-        while pending:
-            now = time.perf_counter()
-            if realtime_deadline is not None and now >= realtime_deadline and p.SAFETY_COMMAND in pending:
-                # Planner and filter must deliver by now: the filter falls back without the
-                # planner (services/safety/component.py).
-                self._publish(session, p.DEADLINE, p.make(p.DEADLINE, step, t_s, {}))
-                realtime_deadline = None
-            late = sorted({self.cycle.producer.get(t, "orchestrator") for t in pending})
-            if now >= deadline:
-                # The culprit is the first service in cycle order still owing a message;
-                # the ones after it are waiting on it.
-                first = next(t for t in self.cycle.order if t in pending)
-                culprit = self.cycle.producer.get(first, "orchestrator")
-                raise RunError(f"service '{culprit}' did not answer step {step} within "
-                               f"{orch.step_timeout_s:g} s (missing: {', '.join(sorted(pending))})",
-                               service=culprit, step=step, kind="timeout")
-            if warn_at is not None and now >= warn_at:
-                # The ladder: warn once, then fault at step_timeout_s.
-                # Named by its run: in a batch, several runs share one stderr.
-                print(f"\ncosim: warning: run {self.run_id} ({self.out_dir}): step {step}: "
-                      f"still waiting for {', '.join(late)} after "
-                      f"{orch.step_warn_s:g} s (fault at {orch.step_timeout_s:g} s)",
-                      file=sys.stderr, flush=True)
-                warn_at = None
-            wake = min(t for t in (deadline, warn_at, realtime_deadline) if t is not None)
-            try:
-                kind, *rest = inbox.get(timeout=max(0.001, min(wake - now, 0.2)))
-            except queue.Empty:
-                dead = self._dead_service()
-                if dead:
-                    raise self._died(dead, step) from None
-                continue
-            if kind == "alive":
-                name, present = rest
-                if not present and name in p.SERVICES:
-                    raise self._died(name, step)
-                continue
-            keyexpr, payload = rest
-            work_started = time.perf_counter()
-            topic = p.topic_of(self.run_id, keyexpr)
-            if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT):
-                continue
-            try:
-                message = p.decode(topic, payload)
-            except p.ProtocolError:
-                self.rejected[topic] = self.rejected.get(topic, 0) + 1
-                continue
-            if topic in self._planner_topics and message["step"] in self._late_planner:
-                # A planner answer that missed its real-time deadline: kept, with its lateness.
-                missed_at = self._late_planner[message["step"]]
-                self.late_messages.append((topic, message, (work_started - missed_at) * 1e3))
-                continue
-            if message["step"] != step or topic in produced:
-                self.rejected[topic] = self.rejected.get(topic, 0) + 1
-                continue
-            produced[topic] = message
-            self._partial[topic] = message
-            pending.discard(topic)
-            if topic == p.CHANNEL_LINK and self._recorder is not None:
-                self._recorder.release()
-            if topic == p.SAFETY_COMMAND:
-                safety_arrival = work_started
-                if message["nominal_source"] != "planner":
-                    # The step goes on without the planner; its answer is recorded when it comes.
-                    missing = self._planner_topics & pending
-                    pending -= missing
-                    self._late_planner[step] = work_started
-            overhead += time.perf_counter() - work_started
+        return _StepState(step=step, t_s=t_s, t0=t0, pending={p.TICK, *self.cycle.producer},
+                          timeout_at=t0 + orch.step_timeout_s, warn_at=t0 + orch.step_warn_s,
+                          realtime_deadline=realtime_deadline,
+                          # The orchestrator's own work this step (tick, decode, checks).
+                          overhead_s=time.perf_counter() - t0)
+
+    def _watch_clock(self, session: zenoh.Session, st: "_StepState") -> None:
+        """The real-time deadline, the warning, then the timeout of the step."""
+        orch = self.scenario.orchestrator
+        now = time.perf_counter()
+        if st.realtime_deadline is not None and now >= st.realtime_deadline \
+                and p.SAFETY_COMMAND in st.pending:
+            # Planner and filter must deliver by now: the filter falls back without the
+            # planner (services/safety/component.py).
+            self._publish(session, p.DEADLINE, p.make(p.DEADLINE, st.step, st.t_s, {}))
+            st.realtime_deadline = None
+        if now >= st.timeout_at:
+            # The culprit is the first service in cycle order still owing a message;
+            # the ones after it are waiting on it.
+            first = next(t for t in self.cycle.order if t in st.pending)
+            culprit = self.cycle.producer.get(first, "orchestrator")
+            raise RunError(f"service '{culprit}' did not answer step {st.step} within "
+                           f"{orch.step_timeout_s:g} s (missing: {', '.join(sorted(st.pending))})",
+                           service=culprit, step=st.step, kind="timeout")
+        if st.warn_at is not None and now >= st.warn_at:
+            # The ladder: warn once, then fault at step_timeout_s. Named by its run: in a
+            # batch, several runs share one stderr.
+            late = sorted({self.cycle.producer.get(t, "orchestrator") for t in st.pending})
+            print(f"\ncosim: warning: run {self.run_id} ({self.out_dir}): step {st.step}: "
+                  f"still waiting for {', '.join(late)} after "
+                  f"{orch.step_warn_s:g} s (fault at {orch.step_timeout_s:g} s)",
+                  file=sys.stderr, flush=True)
+            st.warn_at = None
+
+    def _next_event(self, inbox: queue.Queue, st: "_StepState") -> tuple | None:
+        """The next bus message (topic key, payload), waiting until the next clock event;
+        None if nothing came. A service that died ends the run here."""
+        now = time.perf_counter()
+        wake = min(t for t in (st.timeout_at, st.warn_at, st.realtime_deadline) if t is not None)
+        try:
+            kind, *rest = inbox.get(timeout=max(0.001, min(wake - now, 0.2)))
+        except queue.Empty:
+            dead = self._dead_service()
+            if dead:
+                raise self._died(dead, st.step) from None
+            return None
+        if kind == "alive":
+            name, present = rest
+            if not present and name in p.SERVICES:
+                raise self._died(name, st.step)
+            return None
+        return tuple(rest)
+
+    def _take(self, event: tuple, st: "_StepState") -> None:
+        """Decode one message and file it: this step's, a late planner answer, or rejected."""
+        keyexpr, payload = event
+        work_started = time.perf_counter()
+        topic = p.topic_of(self.run_id, keyexpr)
+        if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT):
+            return
+        try:
+            message = p.decode(topic, payload)
+        except p.ProtocolError:
+            self.rejected[topic] = self.rejected.get(topic, 0) + 1
+            return
+        if topic in self._planner_topics and message["step"] in self._late_planner:
+            # A planner answer that missed its real-time deadline: kept, with its lateness.
+            missed_at = self._late_planner[message["step"]]
+            self.late_messages.append((topic, message, (work_started - missed_at) * 1e3))
+            return
+        if message["step"] != st.step or topic in st.produced:
+            self.rejected[topic] = self.rejected.get(topic, 0) + 1
+            return
+        st.produced[topic] = message
+        self._partial[topic] = message
+        st.pending.discard(topic)
+        if topic == p.CHANNEL_LINK and self._recorder is not None:
+            self._recorder.release()
+        if topic == p.SAFETY_COMMAND:
+            st.safety_arrival = work_started
+            # nominal_source is part of the safety filter's command: only it knows whether
+            # it acted on the planner's command or on its deadline fallback.
+            if message["nominal_source"] != "planner":
+                # The step goes on without the planner; its answer is recorded when it comes.
+                st.pending -= self._planner_topics
+                self._late_planner[st.step] = work_started
+        st.overhead_s += time.perf_counter() - work_started
+
+    def _end_step(self, session: zenoh.Session, st: "_StepState") -> dict[str, dict]:
+        """Release the recorder and add the orchestrator's stats of the step."""
+        sc, orch = self.scenario, self.scenario.orchestrator
         if self._recorder is not None:
             self._recorder.release()
-        cycle_ms = (time.perf_counter() - t0) * 1e3
+        cycle_ms = (time.perf_counter() - st.t0) * 1e3
         # The services' own compute this step, from the bus statistics every scheduler
         # publishes (NaN when a late planner's have not come yet).
-        compute_ms = sum(produced[t]["compute_ms"] if t in produced else math.nan
+        compute_ms = sum(st.produced[t]["compute_ms"] if t in st.produced else math.nan
                          for t in map(p.bus_stats, p.SERVICES))
         if orch.realtime:
-            budget_end = self._t_start + step * sc.dt_s + orch.realtime_budget_ms / 1e3
-            slack_ms = (budget_end - safety_arrival) * 1e3
+            budget_end = self._t_start + st.step * sc.dt_s + orch.realtime_budget_ms / 1e3
+            slack_ms = (budget_end - st.safety_arrival) * 1e3
         else:
             slack_ms = sc.dt_s * 1e3 - compute_ms   # against the cycle it would have in real time
-        stats = p.make(p.ORCHESTRATOR_STATS, step, t_s, {
+        stats = p.make(p.ORCHESTRATOR_STATS, st.step, st.t_s, {
             "cycle_ms": cycle_ms,
             "wait_ms": max(0.0, cycle_ms - compute_ms) if math.isfinite(compute_ms) else cycle_ms,
             # + the recording of the previous step, measured in run()
-            "overhead_ms": overhead * 1e3 + self._last_record_ms,
+            "overhead_ms": st.overhead_s * 1e3 + self._last_record_ms,
             "slack_ms": slack_ms if math.isfinite(slack_ms) else -1e9})
         # Published for live viewers; recorded from here (its echo is ignored above).
         self._publish(session, p.ORCHESTRATOR_STATS, stats)
-        produced[p.ORCHESTRATOR_STATS] = stats
-        return produced
+        st.produced[p.ORCHESTRATOR_STATS] = stats
+        return st.produced
+
+
+@dataclass
+class _StepState:
+    """What the orchestrator tracks while one step is under way."""
+    step: int
+    t_s: float
+    t0: float                          # wall clock at the tick
+    pending: set[str]                  # topics of the step not yet received
+    timeout_at: float
+    warn_at: float | None
+    realtime_deadline: float | None
+    overhead_s: float
+    produced: dict[str, dict] = field(default_factory=dict)
+    safety_arrival: float | None = None
 
 
 def format_progress(scenario: Scenario) -> Callable[[int, dict], None]:

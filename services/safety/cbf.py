@@ -335,51 +335,56 @@ class CbfFilter:
             return SafetyOutput(nominal, False, min_barrier, 0.0, "nominal_safe", True)
 
         start = time.perf_counter()
+        cand = self._candidates(obs, box, nominal)
+        choice, status, feasible = self._select(obs, cand, self._cost(cand, nominal), min_barrier)
+        qp_ms = (time.perf_counter() - start) * 1e3
+        v, omega = box.clip(float(choice[0]), float(choice[1]))
+        return self._output(nominal, box, v, omega, min_barrier, qp_ms, status, feasible)
+
+    def _candidates(self, obs: Observation, box: InputBox, nominal: Command) -> np.ndarray:
+        """Candidate first commands (C x 2 of [v, omega]), the clipped nominal first: the
+        HOCBF-QP's answer (1)-(2) when it has one, the first step of every backup
+        manoeuvre from the current command (recursive feasibility), a grid over the box."""
         v_prev, w_prev = obs.last_command.v_mps, obs.last_command.omega_radps
-        v_nom, w_nom = box.clip(nominal.v_mps, nominal.omega_radps)
-        cands = [(v_nom, w_nom)]
-        # the HOCBF-QP's answer (1)-(2), when it has one
+        cands = [box.clip(nominal.v_mps, nominal.omega_radps)]
         cond = self.conditions(obs)
         u_nom = np.array([(nominal.v_mps - v_prev) / self.dt, nominal.omega_radps])
         qp_status, u = self._solve(cond, box, v_prev, u_nom)
         if qp_status in _ACCEPTED_STATUSES:
             cands.append(box.clip(v_prev + float(u[0]) * self.dt, float(u[1])))
-        # the first step of every backup from the current command (recursive feasibility)
         robot, dt = self.scenario.robot, self.dt
         for tv, tw in zip(self._backup_v, self._backup_w):
             cands.append(box.clip(_toward(v_prev, tv, robot.accel_max_mps2 * dt),
                                   _toward(w_prev, tw, robot.alpha_max_radps2 * dt)))
-        # a grid over the admissible box
         gv = np.linspace(box.v_lo, box.v_hi, GRID_POINTS)
         gw = np.linspace(box.omega_lo, box.omega_hi, GRID_POINTS)
         cands += [(a, b) for a in gv for b in gw]
-        cand = np.array(cands)
-        cost = self._cost(cand, nominal)
+        return np.array(cands)
+
+    def _select(self, obs: Observation, cand: np.ndarray, cost: np.ndarray,
+                min_barrier: float) -> tuple[np.ndarray, str, bool]:
+        """(choice, status, feasible): the cheapest candidate that is safe over the horizon,
+        moved to the closest safe point on the segment from the nominal (cand[0]) to it;
+        with none safe, the ranked fallback (4)."""
         values, first = self.rollout(obs, cand[:, 0], cand[:, 1])
-        H = self.horizon_steps
-        ok = (first >= H).any(axis=1)
+        ok = (first >= self.horizon_steps).any(axis=1)
         if ok.any():
             # inside a true disc already (h < 0): recovering, but reported as infeasible
             feasible = min_barrier >= 0.0
             status = "filtered" if feasible else "recovering"
             idx = np.flatnonzero(ok)
             best = cand[idx[np.argmin(cost[idx])]]
-            # the closest safe point on the segment from the (clipped) nominal to it
+            nominal = cand[0]
             lam = np.linspace(0.0, 1.0, SEGMENT_POINTS + 1)[1:]
-            seg = np.array([v_nom, w_nom]) + lam[:, None] * (best - np.array([v_nom, w_nom]))
+            seg = nominal + lam[:, None] * (best - nominal)
             seg_ok = self.safe(obs, seg[:, 0], seg[:, 1])
-            choice = seg[np.argmax(seg_ok)] if seg_ok.any() else best
-        else:
-            # (4): the largest J (least predicted penetration over the horizon, to 1 mm),
-            # then the latest first violation, then the cost
-            status, feasible = "infeasible", False
-            t_best = first.max(axis=1)                                       # (C,)
-            horizon_min = values.min(axis=2).max(axis=1)                     # J, (C,)
-            order = np.lexsort((cost, -t_best, -np.round(horizon_min, 3)))
-            choice = cand[order[0]]
-        qp_ms = (time.perf_counter() - start) * 1e3
-        v, omega = box.clip(float(choice[0]), float(choice[1]))
-        return self._output(nominal, box, v, omega, min_barrier, qp_ms, status, feasible)
+            return (seg[np.argmax(seg_ok)] if seg_ok.any() else best), status, feasible
+        # (4): the largest J (least predicted penetration over the horizon, to 1 mm),
+        # then the latest first violation, then the cost
+        t_best = first.max(axis=1)                                       # (C,)
+        horizon_min = values.min(axis=2).max(axis=1)                     # J, (C,)
+        order = np.lexsort((cost, -t_best, -np.round(horizon_min, 3)))
+        return cand[order[0]], "infeasible", False
 
     def _cost(self, cand: np.ndarray, nominal: Command) -> np.ndarray:
         """w_a (a - a_nom)^2 + w_omega (omega - omega_nom)^2, a = (v - v_prev)/dt."""
