@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import os
 import signal
-from pathlib import Path
 
 import pytest
 
 from orchestrator.scenario import load_scenario
-
-REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = REPO / "scenarios"
+from tests.helpers import SCENARIOS
 
 
 @pytest.fixture
@@ -123,3 +120,17 @@ def pytest_runtest_makereport(item, call):
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
         report.outcome = "failed"
         report.longrepr = f"{item.nodeid} skipped itself ({reason}); this suite allows no skips"
+
+
+# Tests that start OS processes (services, a `cosim` command, a Dask cluster): slower, and
+# what `pytest -m "not process"` leaves out for a quick run of the unit tests.
+PROCESS_MODULES = {"test_lockstep", "test_faults", "test_deploy", "test_batch_interrupt",
+                   "test_cli_input"}
+PROCESS_FIXTURES = {"no_leftover_processes", "traces"}   # traces: test_plots' recorded runs
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if module in PROCESS_MODULES or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.process)

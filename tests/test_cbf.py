@@ -19,6 +19,7 @@ from scipy.integrate import quad
 from services.safety.cbf import GRID_POINTS, CbfFilter, SafetyOutput
 from services.settings import Scenario
 from services.types import Command, Observation, Obstacle, Pose
+from tests import helpers
 
 R_SAFE = 0.35
 RATE_MBPS = 437.0          # any value: the filter must pass it through untouched
@@ -29,12 +30,9 @@ BOUND_TOL = 1e-12          # float slack when checking bounds (v = v_prev + a dt
 
 def make_scenario(obstacles=(), start=START, goal=GOAL, **safety) -> Scenario:
     """obstacles: ((x, y), (vx, vy)) pairs."""
-    return Scenario.from_dict({
-        "name": "cbf-test",
-        "robot": {"start": list(start), "goal": list(goal)},
-        "safety": {"r_safe_m": R_SAFE, **safety},
-        "obstacles": [{"position": list(p), "velocity": list(v)} for p, v in obstacles],
-    })
+    return helpers.scenario(start, goal, name="cbf-test", safety={"r_safe_m": R_SAFE, **safety},
+                            obstacles=[{"position": list(p), "velocity": list(v)}
+                                       for p, v in obstacles])
 
 
 def nominal_command(pose: Pose, last: Command, scenario: Scenario) -> Command:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from services.channel import model as cm
-from services.settings import ChannelSettings, Scenario
+from services.settings import ChannelSettings
 from services.types import Obstacle, Pose
+from tests import helpers
 
 CH = ChannelSettings()
 
@@ -66,8 +67,8 @@ def test_rician_fading_has_unit_mean_and_K_sets_spread():
 
 
 def _scenario(policy="report", seed=1, psi=500.0):
-    return Scenario.from_dict({"name": "t", "seed": seed, "robot": {"start": [5, 5, 0], "goal": [6, 6]},
-                               "buffer": {"psi_Mbps": psi}, "channel": {"power_policy": policy}})
+    return helpers.scenario((5, 5, 0), (6, 6), seed=seed, buffer={"psi_Mbps": psi},
+                            channel={"power_policy": policy})
 
 
 def test_fading_is_keyed_by_seed_and_step():

@@ -17,8 +17,8 @@ import pytest
 from services import protocol
 from services.settings import SITE_LIMIT_M
 from tests.conftest import SHORT_TOML
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 SCENARIO1 = REPO / "scenarios" / "scenario1.toml"
 
 

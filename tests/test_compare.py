@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -111,6 +112,7 @@ def test_random_family_is_valid_and_reproducible(tmp_path):
             assert blocked, (seed, o)
 
 
+@pytest.mark.process
 def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_processes):
     path = short_scenario_file(duration=1.0)
     out = tmp_path / "cmp"
@@ -131,9 +133,12 @@ def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_
         assert red["per_seed"][i] == pytest.approx(
             100 * (1 - by[("proposed", "report", s)] / by[("motion_baseline", "report", s)]))
     assert "total-energy reduction vs motion_baseline" in proc.stdout
-    assert "runs" in proc.stderr  # the progress bar
+    # stderr is a pipe: plain progress lines, no bar redrawn in place
+    assert re.search(r"^compare short: 8/8 runs done \(0 failed\)", proc.stderr, re.M), proc.stderr
+    assert "\r" not in proc.stderr
 
 
+@pytest.mark.process
 def test_interrupted_sweep_resumes_without_repeating_runs(short_scenario_file, tmp_path,
                                                           no_leftover_processes):
     path = short_scenario_file(duration=0.5)
@@ -166,6 +171,7 @@ def resource_tracker():
     rt.ensure_running()
 
 
+@pytest.mark.process
 def test_sweep_on_a_local_dask_cluster(short_scenario_file, tmp_path, resource_tracker,
                                        no_leftover_processes):
     from dask.distributed import LocalCluster

@@ -28,8 +28,9 @@ from services import dataflow, threads
 from services import protocol as p
 from services.registry import build_component
 from services.runtime import zenoh_config
+from tests.helpers import REPO
+from tests.helpers import deterministic_messages
 
-REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 ORCHESTRATOR_JSON5 = DEPLOY / "orchestrator.json5"
 SERVICE_JSON5 = DEPLOY / "service.json5"
@@ -96,12 +97,6 @@ def _stop(procs) -> None:
         if proc.poll() is None:
             proc.kill()
         proc.wait()
-
-
-def _deterministic(path, run_id):
-    """(topic, log_time, message) of every non-stats message, run id stripped from the key."""
-    return [(p.topic_of(run_id, key), t, msg) for key, t, msg in read_messages(path)
-            if not p.is_stats(p.topic_of(run_id, key))]
 
 
 def _ip(hex_addr: str) -> str:
@@ -398,13 +393,13 @@ def test_default_configuration_two_runs_at_once_are_isolated_and_on_loopback(
     together = run_all("together", concurrently=True)
     alone = run_all("alone", concurrently=False)
     for run_id in scenarios:
-        messages = _deterministic(together[run_id].trace_path, run_id)
-        assert messages == _deterministic(alone[run_id].trace_path, run_id), run_id
+        messages = deterministic_messages(together[run_id].trace_path, run_id)
+        assert messages == deterministic_messages(alone[run_id].trace_path, run_id), run_id
         assert len(messages) == 11 * len([t for t in dataflow.cycle().order if not p.is_stats(t)])
         assert together[run_id].summary["rejected_messages"]["orchestrator"] == {}
     # The two runs differ (another seed and method), so a mix-up could not go unnoticed.
-    assert _deterministic(together["iso-a"].trace_path, "iso-a") != \
-        _deterministic(together["iso-b"].trace_path, "iso-b")
+    assert deterministic_messages(together["iso-a"].trace_path, "iso-a") != \
+        deterministic_messages(together["iso-b"].trace_path, "iso-b")
 
     # While both ran: each router listened on 127.0.0.1 only, and neither the test process
     # (both orchestrators) nor any service had a socket on another address, a listening

@@ -21,18 +21,13 @@ from orchestrator.recorder import Recorder, read_messages, read_metadata
 from orchestrator.scenario import load_scenario
 from services import dataflow
 from services import protocol as p
+from tests.helpers import deterministic_messages, wait_for_trace
 
 SUMMARY_KEYS = {"scenario", "method", "seed", "steps", "duration_s", "reached_goal",
                 "motion_energy_J", "comm_energy_J", "total_energy_J", "lost_Mb", "max_buffer_Mb",
                 "min_buffer_Mb", "power_violations", "max_tx_power_W", "nlos_steps",
                 "nlos_tx_steps", "min_clearance_m", "collisions", "cbf_interventions", "solve_ms",
                 "deadline_misses", "final_buffer_Mb", "drain_energy_J"}
-
-
-def _deterministic(path, run_id):
-    """(topic, log_time, message) of every non-stats message, run id stripped from the key."""
-    return [(p.topic_of(run_id, key), t, msg) for key, t, msg in read_messages(path)
-            if not p.is_stats(p.topic_of(run_id, key))]
 
 
 def _steps_in_file_order(path, run_id):
@@ -67,12 +62,12 @@ def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tm
     other_seed, _ = load_scenario(path, [("seed", 8)])
     c = Lockstep(other_seed, text, tmp_path / "c", run_id="det-c").run()
 
-    msgs_a = _deterministic(a.trace_path, "det-a")
+    msgs_a = deterministic_messages(a.trace_path, "det-a")
     assert len(msgs_a) == 21 * len([t for t in dataflow.cycle().order if not p.is_stats(t)])
-    assert msgs_a == _deterministic(b.trace_path, "det-b")
+    assert msgs_a == deterministic_messages(b.trace_path, "det-b")
 
     # Another seed: other fading (and obstacle noise), so other link messages.
-    fading = lambda run, rid: [m["fading_dB"] for t, _, m in _deterministic(run.trace_path, rid)
+    fading = lambda run, rid: [m["fading_dB"] for t, _, m in deterministic_messages(run.trace_path, rid)
                                if t == p.CHANNEL_LINK]
     assert fading(a, "det-a") != fading(c, "det-c")
 
@@ -106,7 +101,9 @@ def test_cosim_run_command(short_scenario_file, tmp_path, no_leftover_processes)
     assert summary["method"] == "motion_baseline" and summary["seed"] == 3
     assert summary["steps"] == 10
     assert "short / motion_baseline / seed 3" in proc.stdout
-    assert (out / "trace.mcap").stat().st_size > 0
+    # The trace holds every step, 0..10 (10 applied, the last recorded whole).
+    recorded = deterministic_messages(out / "trace.mcap", summary["run_id"])
+    assert sorted({m["step"] for _t, _lt, m in recorded}) == list(range(11))
 
 
 @pytest.mark.parametrize("victim, sig", [("planner", signal.SIGSTOP), ("world", signal.SIGKILL)])
@@ -160,10 +157,7 @@ def test_interrupting_cosim_run_leaves_a_readable_trace_and_no_process(short_sce
     proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     trace = out / "trace.mcap"
-    deadline = time.monotonic() + 120
-    # Wait until a few steps are on disk (the writer flushes every step).
-    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
-        time.sleep(0.05)
+    wait_for_trace(trace, proc)
     children = [c for c in _descendants(proc.pid)]
     assert len(children) >= 4
     proc.send_signal(sig)
@@ -201,9 +195,7 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out),
                              "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     trace = out / "trace.mcap"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
-        time.sleep(0.05)
+    wait_for_trace(trace, proc)
     services = _descendants(proc.pid)
     proc.kill()
     proc.wait()
@@ -235,9 +227,7 @@ def test_a_double_ctrl_c_exits_130_and_leaves_no_process(short_scenario_file, tm
     proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out", str(out),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     trace = out / "trace.mcap"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 20_000):
-        time.sleep(0.05)
+    wait_for_trace(trace, proc)
     children = _descendants(proc.pid)
     proc.send_signal(signal.SIGINT)
     proc.send_signal(signal.SIGINT)

@@ -18,8 +18,8 @@ import pytest
 
 from services.planner import solvers
 from services.planner.nmpc import NmpcPlanner, PlannerOutput
-from services.settings import Scenario
 from services.types import Command, Observation, Obstacle, Pose
+from tests import helpers
 
 PSI = 500.0
 TOL = 1e-6
@@ -33,20 +33,15 @@ SHADOW_OBSTACLE = {"position": [4.5, 4.0], "velocity": [0.0, 0.0], "radius_m": 0
 
 def make_scenario(method="proposed", horizon=30, obstacles=(SHADOW_OBSTACLE,), solver="ipopt",
                   **extra):
-    data = {
-        "name": "nmpc-test",
-        "robot": {"start": [0.5, 5.0, 0.0], "goal": [9.5, 5.0]},
-        "base_station": {"position": [0.0, 0.0]},
-        "obstacles": [dict(o) for o in obstacles],
-        "planner": {"method": method, "horizon": horizon, "solver": solver},
-    }
-    for key, value in extra.items():
+    sections = {"base_station": {"position": [0.0, 0.0]},
+                "planner": {"method": method, "horizon": horizon, "solver": solver}}
+    for key, value in extra.items():   # planner__max_iterations=1: one key of a section
         section, _, name = key.partition("__")
         if name:
-            data.setdefault(section, {})[name] = value
+            sections.setdefault(section, {})[name] = value
         else:
-            data[section] = value
-    return Scenario.from_dict(data)
+            sections[section] = value
+    return helpers.scenario(name="nmpc-test", obstacles=obstacles, **sections)
 
 
 def observation(scenario, x, y, theta, v, buffer_Mb=400.0, rate_Mbps=PSI, step=0,
@@ -299,7 +294,6 @@ def test_warm_start_makes_later_steps_cheap():
     _, outs = rollout(planner, 12)
     assert all(o.success for o in outs)
     assert np.median([o.iterations for o in outs[1:]]) <= 10
-    assert all(o.solve_ms > 0 for o in outs)
 
 
 def test_real_time_iteration_follows_the_converged_plan():

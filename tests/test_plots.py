@@ -23,8 +23,8 @@ from services import protocol as p
 from services.channel.model import cnr_dB, line_of_sight, path_gain_dB
 from services.settings import ChannelSettings
 from services.types import Obstacle
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 SCENARIO1 = REPO / "scenarios" / "scenario1.toml"
 
 

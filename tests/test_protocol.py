@@ -104,6 +104,7 @@ def test_a_malformed_graph_is_refused_when_the_run_is_set_up():
     assert dataflow.derive(previous_step).order[:2] == (p.TICK, p.WORLD_STATE)   # no cycle
 
 
+@pytest.mark.process
 def test_reading_the_contracts_loads_no_solver():
     code = ("import sys; from services import dataflow; dataflow.cycle(); "
             "assert 'casadi' not in sys.modules and 'clarabel' not in sys.modules")

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 IMMERSE = REPO / "data" / "immerse"
 
 # A relative path that climbs with "../" (resolved from the file that names it), and the

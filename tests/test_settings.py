@@ -9,7 +9,7 @@ import pytest
 from cosim.cli import main
 from orchestrator.scenario import load_scenario, parse_override
 from services.settings import Scenario, ScenarioError, iter_keys
-from tests.conftest import REPO, SCENARIOS
+from tests.helpers import REPO, SCENARIOS
 
 
 def test_paper_scenarios_load(scenario1, scenario2):
@@ -64,6 +64,7 @@ def test_cli_refuses_bad_scenario_with_exit_2_and_writes_nothing(tmp_path, capsy
     assert not out.exists()
 
 
+@pytest.mark.process
 def test_cosim_console_script_help():
     out = subprocess.run([sys.executable, "-m", "cosim.cli", "run", "--help"],
                          capture_output=True, text=True, check=True).stdout

@@ -27,8 +27,8 @@ from services.channel.trace import (GridTrace, SeriesTrace, TraceChannel, TraceE
 from services.settings import ChannelSettings, ScenarioError
 from services.types import Obstacle, Pose
 from tests.conftest import SHORT_TOML
+from tests.helpers import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 IMMERSE = REPO / "data" / "immerse"
 PEDESTRIAN_PRX = sorted(IMMERSE.glob("pedestrian_track1_run*_UE_A_5G_prx_rsrp.csv"))
 REPLAYED = (p.WORLD_STATE, p.PLANNER_COMMAND, p.SAFETY_COMMAND, p.CHANNEL_TX)

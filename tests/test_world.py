@@ -4,18 +4,20 @@ import math
 
 import pytest
 
-from services.settings import RobotSettings, Scenario
+from services.settings import RobotSettings
 from services.types import Command
 from services.world.core import WorldCore
 from services.world.energy import motion_energy_J
+from services import streams
+from tests import helpers
 
 
 def _scenario(**buffer):
-    return Scenario.from_dict({
-        "name": "t", "robot": {"start": [1.0, 2.0, 0.0], "goal": [9.0, 9.0]},
-        "buffer": {"initial_Mb": 400.0, "max_Mb": 700.0, "psi_Mbps": 500.0, **buffer},
-        "obstacles": [{"position": [5.0, 5.0], "velocity": [0.1, -0.2], "noise_std_m": 0.0},
-                      {"position": [3.0, 3.0], "velocity": [0.0, 0.0], "noise_std_m": 0.05}]})
+    return helpers.scenario(
+        (1.0, 2.0, 0.0), (9.0, 9.0),
+        buffer={"initial_Mb": 400.0, "max_Mb": 700.0, "psi_Mbps": 500.0, **buffer},
+        obstacles=[{"position": [5.0, 5.0], "velocity": [0.1, -0.2], "noise_std_m": 0.0},
+                   {"position": [3.0, 3.0], "velocity": [0.0, 0.0], "noise_std_m": 0.05}])
 
 
 def test_unicycle_step():
@@ -48,7 +50,9 @@ def test_obstacles_move_linearly_with_seeded_noise():
     s1 = world.advance(world.initial_state(), Command(0, 0, 0), 0)
     noiseless, noisy = s1.obstacles
     assert (noiseless.x_m, noiseless.y_m) == pytest.approx((5.01, 4.98))
-    assert (noisy.x_m, noisy.y_m) != (3.0, 3.0)
+    # The noise of step 1 is the draw of stream (seed, 1, OBSTACLE_NOISE, obstacle 1).
+    dx, dy = streams.stream(1, 1, streams.OBSTACLE_NOISE, 1).normal(0.0, 0.05, 2)
+    assert (noisy.x_m, noisy.y_m) == (3.0 + dx, 3.0 + dy) and abs(dx) + abs(dy) > 0
     again = WorldCore(_scenario()).advance(WorldCore(_scenario()).initial_state(), Command(1, 0, 0), 9)
     assert again.obstacles == s1.obstacles  # the robot's input never shifts a draw
 
