@@ -87,6 +87,25 @@ def cmd_trace_recover(args) -> int:
     return EXIT_OK
 
 
+def cmd_trace_digest(args) -> int:
+    from orchestrator.recorder import deterministic_digest
+    root = Path(args.directory)
+    traces = [root] if root.is_file() else sorted(root.rglob("trace.mcap"))
+    if not traces:
+        print(f"cosim trace digest: no trace.mcap below {root}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for trace in traces:
+        try:
+            digest, count = deterministic_digest(trace)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is named, not raised
+            print(f"cosim trace digest: {trace}: not a readable trace ({exc.__class__.__name__}); "
+                  "try cosim trace recover", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        name = trace.parent.relative_to(root) if trace != root else trace
+        print(f"{digest[:16]}  {count:7d}  {name}")
+    return EXIT_OK
+
+
 def add_trace_commands(subparsers) -> argparse.ArgumentParser:
     """Register `trace import` and `trace export` on the `cosim` sub-parsers."""
     trace = subparsers.add_parser(
@@ -142,6 +161,16 @@ def add_trace_commands(subparsers) -> argparse.ArgumentParser:
                                                    ".mcap file")
     exp.add_argument("--out", required=True, metavar="TRACE.csv", help="trace file to write")
     exp.set_defaults(func=cmd_trace_export)
+
+    dig = sub.add_parser(
+        "digest", help="a digest of every deterministic message of each trace below DIR",
+        description="Print, for every trace.mcap below DIR (or one .mcap file), a SHA-256 over "
+                    "its non-stats messages (topic without the run id, log time, recorded "
+                    "bytes) and their count. Two runs of the same scenario and seed give the "
+                    "same digest, so do two versions of the code that change no result: "
+                    "diff the output of two compare directories to check a refactoring.")
+    dig.add_argument("directory", metavar="DIR", help="a run, compare or sweep directory, or a .mcap")
+    dig.set_defaults(func=cmd_trace_digest)
 
     rec = sub.add_parser(
         "recover", help="rebuild a readable MCAP from a trace whose writer was killed",

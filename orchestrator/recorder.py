@@ -20,6 +20,7 @@ call.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import queue
 import threading
@@ -179,6 +180,24 @@ def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tu
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
             yield channel.topic, message.log_time, json.loads(message.data)
+
+
+def deterministic_digest(path: str | Path) -> tuple[str, int]:
+    """(SHA-256 hex, count) over every non-stats message of a trace: its topic without the
+    run id, its log time and its recorded bytes. Two runs of the same scenario and seed
+    have the same digest; so do two versions of the code that change no result."""
+    digest, count = hashlib.sha256(), 0
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            # keys are cosim/<run_id>/<topic>
+            topic = channel.topic.split("/", 2)[2] if channel.topic.count("/") >= 2 else channel.topic
+            if p.is_stats(topic):
+                continue
+            for part in (topic.encode(), str(message.log_time).encode(), message.data):
+                digest.update(len(part).to_bytes(8, "little"))
+                digest.update(part)
+            count += 1
+    return digest.hexdigest(), count
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:

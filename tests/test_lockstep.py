@@ -71,6 +71,12 @@ def test_multiprocess_runs_are_deterministic_and_ordered(short_scenario_file, tm
                                if t == p.CHANNEL_LINK]
     assert fading(a, "det-a") != fading(c, "det-c")
 
+    # `cosim trace digest` says the same: a and b agree, c differs.
+    digest = subprocess.run([sys.executable, "-m", "cosim.cli", "trace", "digest", str(tmp_path)],
+                            capture_output=True, text=True, check=True).stdout.split("\n")
+    rows = {line.split()[2]: line.split()[:2] for line in digest if line}
+    assert rows["a"] == rows["b"] != rows["c"] and rows["a"][1] == str(len(msgs_a)), rows
+
     # Within each step the messages come in the documented cycle order, log_time = t_s.
     for step, topics in _steps_in_file_order(a.trace_path, "det-a").items():
         assert tuple(topics) == dataflow.cycle().order + (p.ORCHESTRATOR_STATS,), step
