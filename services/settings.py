@@ -243,14 +243,15 @@ class PlannerSettings:
     max_iterations: int = _f(100, "iteration limit of a warm-started solve (every step but "
                                   "the first); at the limit the planner falls back to its "
                                   "previous plan", lo=1, hi=10000)
-    solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (1e-4 "
-                                       "with the warm start gives ~3 iterations per step)",
+    solver_tolerance: float = _f(1e-4, "Ipopt convergence tolerance 'tol' (with the warm "
+                                       "start, a few iterations per step; measured: "
+                                       "benchmarks/NOTES.md, 'Planner solver settings')",
                                  lo=1e-12, hi=1.0, lo_open=True)
     acceptable_iterations: int = _f(3, "Ipopt 'acceptable_iter': a solve also ends after this "
                                        "many consecutive iterates below the acceptable "
-                                       "tolerance 1e-2; 1 stops at the first (measured on "
-                                       "scenario 2, 20 seeds, two runs: median 6.3 -> "
-                                       "4.7-5.3 ms but p99 27 -> 36-40 ms, +0.4 % energy)",
+                                       "tolerance 1e-2; 1 stops at the first (faster at the "
+                                       "median, slower at p99; measured: benchmarks/NOTES.md, "
+                                       "'Planner solver settings')",
                                     lo=0, hi=1000)
     warm_start_mu_init: float = _f(1e-4, "initial barrier parameter of a warm-started solve "
                                          "(the cold first solve uses Ipopt's default 0.1)",
@@ -270,9 +271,9 @@ class PlannerSettings:
                              lo=1, hi=20)
     rti_extra_blocking_margin_m: float = _f(
         0.07, "added to blocking_margin_m in solver = 'sqp_rti': its Gauss-Newton steps track "
-              "the plan and meet shadow edges at higher rates than a converged solve (S2, 60 "
-              "seeds: 0 gives 2.1x the power violations of 'ipopt', 0.07 gives 0.75x at +1.6 % "
-              "energy); 0 compares the two solvers on the same model",
+              "the plan and meet shadow edges at higher rates than a converged solve, which "
+              "the wider margin compensates (measured: benchmarks/NOTES.md, 'Real-time "
+              "iteration (sqp_rti)'); 0 compares the two solvers on the same model",
         lo=0.0, hi=2.0)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
                                         "after reset()): from no warm start the nonconvex "

@@ -68,11 +68,11 @@ Interpretation decisions (besides those of docs/model.md)
 - Obstacle slots: one per scenario obstacle; observed obstacles beyond that number are
   dropped farthest first, missing ones are switched off (active flag 0).
 
-Numerics (measured on scenarios 1 and 2 in closed loop)
+Numerics (the settings' figures: benchmarks/NOTES.md "Planner solver settings")
 - Scaled units inside the NLP: R in Gbps, buffer in Mb, power in W, slacks in the units of
-  their constraint (Gbps, Mb, m^2). Ipopt's own gradient-based scaling is off: with the
-  slack penalties it divided the objective by ~100 and the motion terms fell below the
-  tolerance.
+  their constraint (Gbps, Mb, m^2). Ipopt's own gradient-based scaling is off: the slack
+  penalties' large gradients would shrink the objective until the motion terms fall below
+  the tolerance.
 - Power in the log domain: 1/gamma = exp(-gamma_dB ln10/10), 2^(R/B) - 1 = expm1(R ln2/B),
   and R_max_P = (B/ln 2) softplus(gamma_dB ln10/10 + ln(P_max / c)) with
   c = ln(5 p_BER)/(-1.5): no log of (2^(R/B) - 1), no overflow across 1e0..1e7 of CNR.
@@ -91,10 +91,10 @@ Numerics (measured on scenarios 1 and 2 in closed loop)
   the rate limits and input bounds are variable bounds, not constraint rows.
 - fatrop is not offered: CasADi 3.8's fatrop interface passes no dual start (only x and
   u) and rebuilds the solver on every call, so it cannot be warm-started the way the
-  speed depends on (measured on scenario 2, seed 1, with mu_init = 1e-3 and bound pushes of
-  1e-6: 6-7 iterations at the median but 61-65 at p99, against Ipopt's 3 / 17).
+  speed depends on (measured: benchmarks/NOTES.md "Tried and dropped").
 
-Solver modes (planner.solver; services/planner/solvers.py)
+Solver modes (planner.solver; services/planner/solvers.py; measured:
+benchmarks/NOTES.md "Real-time iteration (sqp_rti)")
 - 'ipopt' (default): the converged interior-point solve above.
 - 'sqp_rti': real-time iteration. Step 0 (and after reset()) is the converged cold Ipopt
   solve; every later step is planner.rti_iterations Gauss-Newton SQP steps from the
@@ -106,13 +106,12 @@ Solver modes (planner.solver; services/planner/solvers.py)
   A QP that does not finish is retried from mu0 = 1e4 (status 'rti_retry'); if that
   fails too, it is replaced by a warm Ipopt solve in the same step (status
   'rti_qp_failed:ipopt:...').
-  Full steps, no line search. Measured: a lower iteration limit does not pay (with the
-  earlier mu0 = 100 and tight tolerances, a limit of 15 truncated HPIPM's steps and
-  derailed the plan: 36 fallbacks and +40 % energy over 20 seeds of scenario 2).
+  Full steps, no line search; a lower QP iteration limit truncates HPIPM's steps and
+  derails the plan.
   The real-time mode predicts shadows with a wider margin (planner.
   rti_extra_blocking_margin_m on top of blocking_margin_m): with the same margin as
   'ipopt' its Gauss-Newton steps, which track the first converged plan, meet the shadows'
-  edges at higher rates, and it exceeds P_max in NLOS about twice as often (README, "Speed").
+  edges at higher rates and exceed P_max in NLOS more often.
 - planner.jit: the solver's functions as C, compiled once per problem with gcc at
   construction and cached by the hash of the code (solvers.cache_dir()).
 - A failed solve (iteration limit, NaN) returns the fallback command, but the next step
@@ -184,27 +183,23 @@ def ipopt_options(pl) -> tuple[dict, dict]:
         "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
         "ipopt.tol": pl.solver_tolerance, "ipopt.max_iter": pl.cold_max_iterations,
         "ipopt.hessian_approximation": "exact", "ipopt.linear_solver": "mumps",
-        # The NLP is scaled by hand (Gbps, Mb, W). Ipopt's gradient-based scaling would
-        # divide the objective by ~100 (the slack penalties have large gradients), so
-        # that the motion terms fall below the tolerance: more iterations, worse plans.
+        # The NLP is scaled by hand (Gbps, Mb, W); Ipopt's gradient-based scaling would
+        # let the slack penalties' gradients push the motion terms below the tolerance.
         "ipopt.nlp_scaling_method": "none",
-        # Measured in closed loop (scenarios 1 and 2): the adaptive barrier update and
-        # an 'acceptable' exit (scaled error < 1e-2 for 3 iterations) cut the tail of
-        # the iteration counts (p90 ~40 -> ~18, no iteration-limit failures) at a
-        # median cost of one or two iterations. The warm start shifts the active set
-        # (a new stage at the end, an intervention of the safety filter), and with the
-        # monotone update and a tiny mu Ipopt crawls along the bounds.
+        # Adaptive barrier update and an 'acceptable' exit: the warm start shifts the
+        # active set (a new stage at the end, an intervention of the safety filter), and
+        # with the monotone update and a tiny mu Ipopt crawls along the bounds (the tail
+        # of the iteration counts: benchmarks/NOTES.md "Planner solver settings").
         "ipopt.mu_strategy": "adaptive",
         "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": pl.acceptable_iterations,
-        # Measured on scenario 2, seeds 1-3, two planners solving every observation of
-        # the same closed loop in turn: MUMPS without its permuting and numerical
-        # scaling, and no residual check of each linear solve, cut the median solve
-        # time by ~24 % at the same closed-loop energy (the KKT system is small and
-        # scaled by hand, see above).
+        # MUMPS without its permuting and numerical scaling, and no residual check of
+        # each linear solve: the KKT system is small and scaled by hand (faster at the
+        # same energy: benchmarks/NOTES.md "Planner solver settings").
         "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
         "ipopt.fast_step_computation": "yes",
         # The multipliers of the parameters are not used: CasADi would spend a
-        # Jacobian evaluation on them after every solve (~4 % of a warm solve, paired).
+        # Jacobian evaluation on them after every solve (benchmarks/NOTES.md "Planner
+        # solver settings").
         "calc_lam_p": False,
         "error_on_fail": False,
     }
@@ -217,12 +212,9 @@ def ipopt_options(pl) -> tuple[dict, dict]:
         "ipopt.warm_start_slack_bound_push": 1e-6,
         "ipopt.warm_start_slack_bound_frac": 1e-6,
         "ipopt.warm_start_mult_bound_push": 1e-6,
-        # No floor under the adaptive barrier (Ipopt's mu_min stays 1e-11). A floor of
-        # 1e-6 cut the iterations on scenario 2 (20 seeds: 3 -> 2 at the median,
-        # 16 -> 13 at p99; median solve 5.4 -> 4.3 ms) at the same energy, but at
-        # psi = 1000 Mbps it led 12 of 20 seeds to worse paths (NLOS transmit steps
-        # 21.8 -> 28.2 on average, median total energy +8 %, mean +41 %), and it kept
-        # weakly active bounds off (the final buffer ~10 Mb below its limit).
+        # No floor under the adaptive barrier (Ipopt's mu_min stays 1e-11): a floor is
+        # faster but leads to worse paths at high psi and keeps weakly active bounds off
+        # (benchmarks/NOTES.md "Tried and dropped").
     })
     return ipopt_base, ipopt_warm
 
@@ -233,12 +225,9 @@ def hpipm_options() -> dict:
              "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
              "warm_start": False, "abs_form": 1}
     # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
-    # back to Ipopt. Measured in the step form (before abs_form) on scenario 2,
-    # seeds 1-20: 6 QPs (all within the first 16 steps) hit the iteration limit,
-    # and even 300 iterations did not finish them; from mu0 = 1e4 the one replayed
-    # took 18 iterations (3 ms), where the Ipopt fallback took 57-108 ms (80-100
-    # iterations: the warm start that the QP failed from is a poor one). With
-    # abs_form no QP of seeds 1-60 needs it; it stays as the cheaper safety net.
+    # back to Ipopt: the retry costs milliseconds, the Ipopt fallback from the poor warm
+    # start the QP failed from can take more than a cycle (benchmarks/NOTES.md
+    # "Real-time iteration (sqp_rti)").
 
 
 class NmpcPlanner:
@@ -517,22 +506,12 @@ class NmpcPlanner:
             # defaults: mu0 = 10, 1e-6 / 1e-8): the QP is the local model of one SQP step,
             # so it need not be solved more exactly than the NLP (planner.solver_tolerance),
             # and with the loose exit a large mu0 (the fake bounds at +-inf = 1e4 put the
-            # complementarity at that scale) lets HPIPM centre in a few steps. Measured on
-            # scenario 2, 20 seeds (benchmarks/planner_speed.py): 21 -> 6 QP iterations
-            # (median), 5.0 / 10.9 -> 2.1 / 4.6 ms per step (median / p99; later runs of
-            # the same code spread to 3.2 / 9.1 with the VM's load), same energy, no QP
-            # fallback. The loose exit alone gave 20.8 iterations and mu0 = 1e5 alone ran
-            # into the 50-iteration limit (p90 25 ms).
+            # complementarity at that scale) lets HPIPM centre in a few steps.
             # abs_form: HPIPM's absolute formulation (its 'speed_abs' mode has it), which
             # solves for the next iterate instead of the step and checks only the
-            # complementarity at exit, with the residual limits above otherwise unused.
-            # Measured on scenario 2, seeds 1-60 (benchmarks/planner_speed.py): QP
-            # iterations 6-7 -> 5 (median), 22 -> 18 (p99), median / p99 step 1.7-2.0 /
-            # 4.2-6.1 -> 1.1-1.35 / 2.8-3.5 ms, no QP left unfinished (6 before, below),
-            # 52 -> 45 power violations, 150.5 -> 150.4 J. Replayed on 250 QPs, u_0 agrees
-            # with a tight solve to 1.3e-3 (median; the step form: 8e-5), inside what the
-            # NLP tolerance allows anyway. ('speed_abs' itself, with its 1e-8 exit, needed
-            # 1.5x the time.)
+            # complementarity at exit, with the residual limits above otherwise unused:
+            # fewer QP iterations, and u_0 within what the NLP tolerance allows anyway.
+            # (Measured: benchmarks/NOTES.md "Real-time iteration (sqp_rti)".)
             hpipm = hpipm_options()
             self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
                                   solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
@@ -549,9 +528,9 @@ class NmpcPlanner:
         # c_j = [du_j, slacks_j]: the input applied at stage j is u_j = u_{j-1} + du_j.
         # So the rate limits |u_j - u_{j-1}| <= a dt are bounds on du_j and the input
         # bounds are bounds on the copy of u_j in x_{j+1}: no constraint rows for either
-        # (measured: 3 fewer rows and slacks per stage in Ipopt's KKT system, the same
-        # optimum). x_0 is a variable fixed by equality rows. Constraint rows: per stage
-        # [gap_j (nxa), con_j], with the rows x_0 = (z_k, u_prev) appended to con_0;
+        # (a smaller KKT system, the same optimum). x_0 is a variable fixed by equality
+        # rows. Constraint rows: per stage [gap_j (nxa), con_j], with the rows
+        # x_0 = (z_k, u_prev) appended to con_0;
         # gap_j = F(x_j, c_j) - x_{j+1}. The buffer and obstacle rows on z_{j+1} are
         # written through f(z_j, u_j), so every row of stage j depends on (x_j, c_j) only.
         # Parameter vector p: z_init, u_prev, reference (2 x N+1), goal, obstacles.

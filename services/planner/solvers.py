@@ -76,11 +76,9 @@ class BufferedCall:
     conversion.
 
     Why not ``f(x0=..., ...)``: CasADi's Python binding converts every numpy argument
-    element by element into a DM and builds a DM for every output. Measured here on
-    vectors of the planner's sizes (6 inputs of 150-800 entries, 3 outputs): 0.27 ms per
-    call for the inputs and another 0.1 ms for the outputs, against 3 us through the
-    buffer. Replayed on the warm Ipopt solves of scenario 2 (seed 1, 250 calls), the
-    median solve fell from 6.8 to 6.1 ms with identical iterates.
+    element by element into a DM and builds a DM for every output, a fixed cost on every
+    call of a timed step; the buffer passes pointers (measured: benchmarks/NOTES.md
+    "Planner solver settings").
 
     ``call(**inputs)`` takes every input by name (missing ones keep their last value) and
     returns the outputs by name, as fresh arrays (the buffer's own are reused next call).
@@ -121,11 +119,10 @@ class RtiStep:
     [x0 u0 x1 u1 ... xN] / [gap_k, con_k] layout that HPIPM's structure detection reads).
 
     The QP's data, its bounds around w and the HPIPM solve are one CasADi function
-    (``step``), called once per step: paired on the same QPs of scenario 2, 1.77 against
-    2.03 ms per step (median) for evaluating qp_data and calling the QP solver
-    separately from Python, with identical iterates. CasADi's HPIPM
-    interface ignores a dual start (and the primal start with HPIPM's warm_start off),
-    so the step takes none.
+    (``step``), called once per step: one call from Python instead of two, with identical
+    iterates (measured: benchmarks/NOTES.md "Real-time iteration (sqp_rti)"). CasADi's
+    HPIPM interface ignores a dual start (and the primal start with HPIPM's warm_start
+    off), so the step takes none.
     """
 
     def variant(self, **hpipm_options) -> "RtiStep":

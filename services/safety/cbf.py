@@ -29,14 +29,14 @@ discrete guard (linear in a, an inner approximation of the exact sampled conditi
 
     |w|^2 + 2 v dt (w . e) - r_safe^2  >=  min(0, h_k).                                (2)
 
-Predictive condition (decision; this is what decides). (1)-(2) look one instant ahead: at
-alpha = (1, 2) /s they braked for an obstacle 2 m away (43-58 interventions per closed-loop
-run), yet with the robot nearly at rest (v ~ 0: the omega term of (1) vanishes) two
-obstacles converging on it made them infeasible for ~20 steps and the robot was caught
-(Scenario 2, communication baseline). The filter therefore asks whether a collision is
-actually possible within a short horizon T = horizon_s (H = T/dt steps), on the exact
-sampled dynamics of the world (p_{k+1} = p_k + v_k dt e(theta_k), theta_{k+1} = theta_k +
-omega_k dt) with constant-velocity obstacles p^o_{k+j} = p^o_k + j dt v^o. A first command
+Predictive condition (decision; this is what decides). (1)-(2) look one instant ahead:
+they brake early for distant obstacles, and with the robot nearly at rest (v ~ 0: the
+omega term of (1) vanishes) obstacles converging on it can make them infeasible for many
+steps (observed in closed loop: benchmarks/NOTES.md "Safety filter"). The filter
+therefore asks whether a collision is actually possible within a short horizon
+T = horizon_s (H = T/dt steps), on the exact sampled dynamics of the world
+(p_{k+1} = p_k + v_k dt e(theta_k), theta_{k+1} = theta_k + omega_k dt) with
+constant-velocity obstacles p^o_{k+j} = p^o_k + j dt v^o. A first command
 u_0 = (v_0, omega_0) is safe if, after it, one of the backup manoeuvres b in B keeps every
 predicted gap to the inflated disc r = r_safe + margin_m non-negative:
 
@@ -71,9 +71,9 @@ Step (one per control period):
          the horizon: the maximin of the barrier over the next H steps, input limits kept),
       2. the latest first violation max_b min{j : min_o g_o(j) < 0} (time to collision),
       3. the cost.
-    Ranking by the first violation instead (brake to postpone contact by a step) was
-    tried: at psi = 1000 Mbps in Scenario 2 it braked the robot into a closing gap between
-    three people that the planner was escaping (30 collision steps in seed 3, 0 with J).
+    J comes first because braking to postpone contact by a step (ranking by the first
+    violation) can brake the robot into a closing gap that the planner is escaping
+    (tried and dropped: benchmarks/NOTES.md "Safety filter").
     Typical outcomes: swerving at speed from a fast head-on obstacle, reversing from one
     that chases the robot, braking when inside a disc and heading in.
   * already inside a true disc (h < 0) with a safe (recovering) candidate: that candidate,
