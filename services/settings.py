@@ -275,6 +275,14 @@ class PlannerSettings:
               "the wider margin compensates (measured: benchmarks/NOTES.md, 'Real-time "
               "iteration (sqp_rti)'); 0 compares the two solvers on the same model",
         lo=0.0, hi=2.0)
+    solver_options: dict = field(default_factory=dict, metadata={
+        "doc": "options passed through to the solvers, overriding the project's own: "
+               "'ipopt.<name>' to Ipopt (both the cold and the warm solves, e.g. "
+               "{\"ipopt.max_iter\" = 50}), 'hpipm.<name>' to HPIPM in solver = 'sqp_rti' "
+               "(e.g. {\"hpipm.iter_max\" = 20}); values are numbers, booleans or strings. "
+               "An option the solver does not know stops the planner at its start, with "
+               "the solver's message in logs/planner.log",
+        "options_prefixes": ("ipopt.", "hpipm.")})
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
                                         "after reset()): from no warm start the nonconvex "
                                         "problem can need a few hundred iterations",
@@ -448,7 +456,8 @@ def _type_name(tp) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             return "array of tables"
         return f"array of {len(args)} numbers"
-    return {float: "number", int: "integer", bool: "boolean", str: "string"}.get(tp, str(tp))
+    return {float: "number", int: "integer", bool: "boolean", str: "string",
+            dict: "table"}.get(tp, str(tp))
 
 
 def _build(cls, data: Any, prefix: str):
@@ -475,6 +484,8 @@ def _build(cls, data: Any, prefix: str):
 def _convert(tp, value, key: str, meta):
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, key + ".")
+    if tp is dict:
+        return _options(value, key, meta)
     origin = typing.get_origin(tp)
     if origin is tuple:
         args = typing.get_args(tp)
@@ -488,6 +499,28 @@ def _convert(tp, value, key: str, meta):
     if isinstance(tp, types.UnionType):
         tp = typing.get_args(tp)[0]
     return _scalar(tp, value, key, meta)
+
+
+def _options(value, key: str, meta) -> dict:
+    """A table of solver options: names with an allowed prefix, scalar values."""
+    prefixes = meta.get("options_prefixes", ())
+    if not isinstance(value, dict):
+        raise ScenarioError(key, value, "must be a table of options, e.g. "
+                                        "{\"ipopt.max_iter\" = 50}")
+    out = {}
+    for name, option in value.items():
+        if not (isinstance(name, str) and name.startswith(prefixes) and len(name) <= 100
+                and len(name) > min(map(len, prefixes))):
+            raise ScenarioError(f"{key}.{name}", option,
+                                f"an option name starts with {' or '.join(map(repr, prefixes))}")
+        if isinstance(option, float) and not math.isfinite(option):
+            raise ScenarioError(f"{key}.{name}", option, "must be a finite number")
+        if not isinstance(option, (bool, int, float, str)) or (isinstance(option, str)
+                                                                and len(option) > 200):
+            raise ScenarioError(f"{key}.{name}", option,
+                                "must be a number, a boolean or a string (at most 200 characters)")
+        out[name] = option
+    return out
 
 
 def _scalar(tp, value, key: str, meta):
@@ -558,6 +591,8 @@ def iter_keys(cls=Scenario, prefix: str = ""):
             default = "required"
         elif f.default is not dataclasses.MISSING:
             default = f.default
+        elif f.default_factory is not dataclasses.MISSING and not dataclasses.is_dataclass(tp):
+            default = f.default_factory()
         else:
             default = None
         allowed = _range(f.metadata).replace(" within ", "range ") or _choices(f.metadata).strip()

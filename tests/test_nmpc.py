@@ -435,3 +435,22 @@ def test_a_qp_that_hpipm_does_not_finish_is_retried_then_solved_by_ipopt():
     assert out.status.startswith("rti_qp_failed:ipopt:")
     assert out.success
     assert_plan_admissible(planner, out, obs)
+
+
+def test_solver_options_pass_through_to_ipopt_and_hpipm():
+    """planner.solver_options override the project's own options (do-mpc's nlpsol_opts)."""
+    obs_of = lambda sc: observation(sc, 0.5, 5.0, 0.0, v=0.0)  # noqa: E731
+    default = NmpcPlanner(make_scenario("proposed", horizon=20))
+    assert default.make_step(obs_of(default.scenario)).success
+    capped = NmpcPlanner(make_scenario("proposed", horizon=20,
+                                       planner__solver_options={"ipopt.max_iter": 1}))
+    out = capped.make_step(obs_of(capped.scenario))
+    assert not out.success and out.iterations == 1 and out.status == "Maximum_Iterations_Exceeded"
+
+    # hpipm.*: one HPIPM iteration finishes no QP, so the real-time step falls back to Ipopt.
+    rti = NmpcPlanner(make_scenario("proposed", horizon=20, solver="sqp_rti",
+                                    planner__solver_options={"hpipm.iter_max": 1}))
+    first = rti.make_step(obs_of(rti.scenario))
+    nxt = Observation(step=1, t_s=0.1, pose=Pose(*first.plan_xy[1], 0.0),
+                      buffer_Mb=first.plan_buffer_Mb[1], last_command=first.command, obstacles=())
+    assert rti.make_step(nxt).status.startswith("rti_qp_failed:ipopt:")

@@ -92,3 +92,19 @@ def test_scenario_files_set_every_model_parameter():
         for key in ("los_eta", "nlos_eta", "los_K_dB", "nlos_K_dB", "noise_dBm", "p_ber", "p_max_W",
                     "bandwidth_MHz", "rate_max_Mbps", "rate_accel_max_Mbps2"):
             assert key in data["channel"], (name, key)
+
+
+def test_solver_options_are_a_table_of_prefixed_scalars():
+    sc, resolved = load_scenario(SCENARIOS / "scenario1.toml",
+                                 [parse_override('planner.solver_options={"ipopt.max_iter" = 7, '
+                                                 '"hpipm.mode" = "robust"}')])
+    assert sc.planner.solver_options == {"ipopt.max_iter": 7, "hpipm.mode": "robust"}
+    assert Scenario.from_dict(resolved).planner.solver_options == sc.planner.solver_options
+    for bad, key in (('{"max_iter" = 7}', "planner.solver_options.max_iter"),
+                     ('{"ipopt." = 7}', "planner.solver_options.ipopt."),
+                     ('{"ipopt.tol" = [1, 2]}', "planner.solver_options.ipopt.tol"),
+                     ("12", "planner.solver_options")):
+        with pytest.raises(ScenarioError) as err:
+            load_scenario(SCENARIOS / "scenario1.toml",
+                          [parse_override(f"planner.solver_options={bad}")])
+        assert err.value.key == key, (bad, err.value.key)

@@ -216,18 +216,20 @@ def ipopt_options(pl) -> tuple[dict, dict]:
         # faster but leads to worse paths at high psi and keeps weakly active bounds off
         # (benchmarks/NOTES.md "Tried and dropped").
     })
-    return ipopt_base, ipopt_warm
+    # The user's planner.solver_options last: they override ours (do-mpc's nlpsol_opts).
+    user = {k: v for k, v in pl.solver_options.items() if k.startswith("ipopt.")}
+    return {**ipopt_base, **user}, {**ipopt_warm, **user}
 
 
-def hpipm_options() -> dict:
-    """HPIPM's options for the real-time iteration's QP (benchmarks/NOTES.md)."""
-    return {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
-             "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
-             "warm_start": False, "abs_form": 1}
-    # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
-    # back to Ipopt: the retry costs milliseconds, the Ipopt fallback from the poor warm
-    # start the QP failed from can take more than a cycle (benchmarks/NOTES.md
-    # "Real-time iteration (sqp_rti)").
+def hpipm_options(pl) -> dict:
+    """HPIPM's options for the real-time iteration's QP (benchmarks/NOTES.md), then the
+    user's 'hpipm.<name>' entries of planner.solver_options."""
+    ours = {"mode": "speed", "iter_max": 50, "mu0": 1e5, "res_g_max": 1e-4,
+            "res_b_max": 1e-4, "res_d_max": 1e-4, "res_m_max": 1e-4,
+            "warm_start": False, "abs_form": 1}
+    user = {k.removeprefix("hpipm."): v for k, v in pl.solver_options.items()
+            if k.startswith("hpipm.")}
+    return {**ours, **user}
 
 
 class NmpcPlanner:
@@ -512,7 +514,11 @@ class NmpcPlanner:
             # complementarity at exit, with the residual limits above otherwise unused:
             # fewer QP iterations, and u_0 within what the NLP tolerance allows anyway.
             # (Measured: benchmarks/NOTES.md "Real-time iteration (sqp_rti)".)
-            hpipm = hpipm_options()
+            hpipm = hpipm_options(pl)
+            # A QP that HPIPM cannot finish is retried from mu0 = 1e4 before the step falls
+            # back to Ipopt: the retry costs milliseconds, the Ipopt fallback from the poor
+            # warm start the QP failed from can take more than a cycle (benchmarks/NOTES.md
+            # "Real-time iteration (sqp_rti)").
             self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
                                   solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
 
