@@ -121,12 +121,14 @@ def test_moving_obstacle_encounter_keeps_h_nonnegative(obstacle):
     unfiltered = simulate(make_scenario([obstacle], enabled=False))
     assert min(unfiltered.true_h) < 0.0, "the encounter must be a collision without the filter"
 
-    run = simulate(make_scenario([obstacle]))
+    scenario = make_scenario([obstacle])
+    run = simulate(scenario)
     assert min(run.true_h) >= 0.0
     assert any(out.intervened for out in run.outputs)
     assert all(out.feasible for out in run.outputs)
-    for out, nominal in zip(run.outputs, run.nominals):
+    for out, nominal, previous in zip(run.outputs, run.nominals, run.previous):
         assert out.command.rate_Mbps == nominal.rate_Mbps
+        assert_admissible(scenario, out.command, previous)
 
 
 def test_obstacle_velocity_enters_the_barrier_derivatives():
@@ -210,15 +212,8 @@ def test_inadmissible_nominal_is_clipped_even_without_obstacles():
 # ----------------------------------------------------------------------------- bounds
 
 def test_input_bounds_and_rate_limits_hold_on_every_command():
-    scenario = make_scenario([HEAD_ON_OFFSET, CROSSING_FROM_RIGHT, ((6.5, 4.6), (-0.2, 0.1))])
-    runs = [simulate(scenario, steps=200, noise_std_m=0.01, seed=seed) for seed in (1, 2)]
-    runs.append(simulate(make_scenario([HEAD_ON]), steps=200))
-    for run in runs:
-        assert any(out.intervened for out in run.outputs)
-        for out, previous in zip(run.outputs, run.previous):
-            assert_admissible(scenario, out.command, previous)
-
-    # Random states, obstacles and (often inadmissible) nominal commands.
+    """Random states, obstacles and (often inadmissible) nominal commands; the closed loops
+    of test_noisy_obstacles_stay_outside check the same on every command they give."""
     rng = np.random.default_rng(7)
     scenario = make_scenario([((0.0, 0.0), (0.0, 0.0))])
     filt = CbfFilter(scenario)
@@ -360,10 +355,12 @@ NOISY_ENCOUNTERS = {
 def test_noisy_obstacles_stay_outside(encounter, seed):
     """Process noise on the obstacle positions (0.01 m per step, the scenario default) is
     not in the filter's prediction: the margin must absorb it."""
-    run = simulate(make_scenario(NOISY_ENCOUNTERS[encounter]), steps=250, noise_std_m=0.01,
-                   seed=seed)
+    scenario = make_scenario(NOISY_ENCOUNTERS[encounter])
+    run = simulate(scenario, steps=250, noise_std_m=0.01, seed=seed)
     assert min(run.true_h) >= 0.0
     assert any(out.intervened for out in run.outputs)
+    for out, previous in zip(run.outputs, run.previous):   # input bounds and rate limits
+        assert_admissible(scenario, out.command, previous)
 
 
 @pytest.mark.parametrize("name", ["scenario1", "scenario2"])
