@@ -153,7 +153,7 @@ def import_series(raw: str | Path, out: str | Path, sample_interval_s: float,
     i_min = int(np.argmin(samples))
     k_max = int(np.argmax(values))
     comments = [
-        f"excess_loss trace imported by `cosim trace import` (docs/traces.md)",
+        "excess_loss trace imported by `cosim trace import` (docs/traces.md)",
         f"source: {raw.name} ({len(samples)} samples, header-less dBm series)",
         f"sample interval: {sample_interval_s!r} s (given on the command line)",
         f"LOS level: {level!r} dBm ({source}); excess_loss_dB = LOS level - sample",
