@@ -27,7 +27,10 @@ TABLE_ROWS = (
     ("motion_energy_J", "motion energy", "J", "report"),
     ("comm_energy_J", "communication energy", "J", "report"),
     ("total_energy_J", "total energy", "J", "report"),
+    ("comm_energy_expected_J", "communication energy, no fading", "J", "report"),
     ("duration_s", "time to goal", "s", "report"),
+    ("sent_Mb", "delivered by arrival", "Mb", "report"),
+    ("energy_per_delivered_Gb_J", "energy per delivered Gb", "J", "report"),
     ("final_buffer_Mb", "final buffer", "Mb", "report"),
     ("drain_energy_J", "drain energy", "J", "report"),
     ("power_violations", "power violations (steps)", "", "report"),
@@ -40,7 +43,8 @@ TABLE_ROWS = (
 )
 
 CSV_FIELDS = ("scenario", "method", "power_policy", "seed", "status", "reached_goal", "steps",
-              "duration_s", "motion_energy_J", "comm_energy_J", "total_energy_J", "lost_Mb",
+              "duration_s", "motion_energy_J", "comm_energy_J", "total_energy_J",
+              "comm_energy_expected_J", "sent_Mb", "energy_per_delivered_Gb_J", "lost_Mb",
               "final_buffer_Mb", "drain_energy_J", "max_buffer_Mb", "min_buffer_Mb",
               "power_violations", "max_tx_power_W", "nlos_steps", "nlos_tx_steps",
               "min_clearance_m", "collisions", "cbf_interventions", "deadline_misses",

@@ -9,6 +9,12 @@ the energy model); buffer, clearance and collision figures are over the states 0
 look cheap by arriving full (docs/model.md, "Energy"). This is the energy to send the final
 buffer at the hardware rate in the channel expected at the final position (expected gain,
 no fading, with the final step's LOS state), sensors off.
+
+Fair accounting beside the energies: ``sent_Mb`` is what was delivered by arrival,
+``energy_per_delivered_Gb_J`` the total energy over it, and ``comm_energy_expected_J`` the
+communication energy of the same rates sent over the same geometry without the fading
+(each step's CNR less its fading draw): Rician fading makes fixed-rate NLOS energy
+heavy-tailed, and this separates what the geometry costs from what the fading tail adds.
 """
 
 from __future__ import annotations
@@ -61,6 +67,9 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
     motion = motion_energy_J([c["v_mps"] for c in cmds], [c["omega_radps"] for c in cmds],
                              scenario.robot, dt)
     comm = comm_energy_J([t["tx_power_W"] for t in txs], dt)
+    comm_expected = comm_energy_J(
+        [required_power_W(t["rate_sent_Mbps"], lk["cnr_dB"] - lk["fading_dB"], scenario.channel)
+         for t, lk in zip(txs, links)], dt)
 
     clearances = []
     for s in states:
@@ -105,6 +114,9 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
         "total_energy_J": motion + comm,
         "lost_Mb": final["lost_Mb"],
         "sent_Mb": final["sent_Mb"],
+        "energy_per_delivered_Gb_J": ((motion + comm) / (final["sent_Mb"] / 1000.0)
+                                      if final["sent_Mb"] > 0 else None),
+        "comm_energy_expected_J": comm_expected,
         "max_buffer_Mb": max(buffers),
         "min_buffer_Mb": min(buffers),
         "final_buffer_Mb": final["buffer_Mb"],
