@@ -368,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
 
     cmp = sub.add_parser("compare", help="the three methods on the same seeds: tables like the paper's",
-                         description="Run proposed, motion_baseline and comm_baseline on the same seeds "
+                         description="Run proposed, the paper's baselines (motion_baseline, comm_baseline) and "
+                                     "the best_fixed_rate reference on the same seeds "
                                      "under both power conventions (report: energies; clip: lost data) "
                                      "and print mean, 95% CI and median per method, and the paired "
                                      "total-energy reduction of the proposed method. Writes "

@@ -27,7 +27,7 @@ TABLE_ROWS = (
     ("motion_energy_J", "motion energy", "J", "report"),
     ("comm_energy_J", "communication energy", "J", "report"),
     ("total_energy_J", "total energy", "J", "report"),
-    ("comm_energy_expected_J", "communication energy, no fading", "J", "report"),
+    ("comm_energy_expected_J", "comm. energy, no fading", "J", "report"),
     ("duration_s", "time to goal", "s", "report"),
     ("sent_Mb", "delivered by arrival", "Mb", "report"),
     ("energy_per_delivered_Gb_J", "energy per delivered Gb", "J", "report"),

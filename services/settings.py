@@ -30,8 +30,9 @@ from services import protocol
 SITE_LIMIT_M = 1e4
 #: rate_max_Mbps / bandwidth_MHz, bit/s/Hz (see Scenario._check_consistency).
 MAX_SPECTRAL_EFFICIENCY = 64.0
-#: planner.method: the proposed method first, then the paper's two baselines (Sec. V).
-METHODS = ("proposed", "motion_baseline", "comm_baseline")
+#: planner.method: the proposed method first, then the paper's two baselines (Sec. V), then
+#: the reference policies beyond the paper (services/planner/fixed_rate.py).
+METHODS = ("proposed", "motion_baseline", "comm_baseline", "best_fixed_rate")
 BASELINES = METHODS[1:]
 
 class ScenarioError(ValueError):
@@ -197,7 +198,10 @@ class ChannelSettings:
 class PlannerSettings:
     """NMPC of Sec. IV-A with the paper's weights (docs/model.md)."""
     method: str = _f("proposed", "'proposed' (R free), 'motion_baseline' (no communication "
-                                 "terms, R = psi), 'comm_baseline' (full NMPC, R = psi)",
+                                 "terms, R = psi), 'comm_baseline' (full NMPC, R = psi), 'best_fixed_rate' (R = psi, "
+                                 "the cheapest of a searched grid of wait-then-drive plans "
+                                 "with the nominal obstacle motion known: a bound on any "
+                                 "fixed-rate method)",
                      choices=METHODS)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
     input_weights: tuple[float, float, float] = _f(

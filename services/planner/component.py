@@ -22,8 +22,12 @@ class PlannerComponent(Component):
 
     def __init__(self, scenario: Scenario):
         # Imported here: reading the contract (services/dataflow.py) must not load CasADi.
-        from services.planner.nmpc import NmpcPlanner
-        self.planner = NmpcPlanner(scenario)
+        if scenario.planner.method == "best_fixed_rate":
+            from services.planner.fixed_rate import FixedRatePlanner
+            self.planner = FixedRatePlanner(scenario)
+        else:
+            from services.planner.nmpc import NmpcPlanner
+            self.planner = NmpcPlanner(scenario)
 
     def on_state(self, step: int, inputs: dict) -> dict:
         out = self.planner.make_step(p.observation_of(inputs[p.WORLD_STATE]))

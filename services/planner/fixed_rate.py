@@ -1,0 +1,239 @@
+"""`best_fixed_rate`: the cheapest plan any fixed-rate method could follow, found by search.
+
+A reference policy beyond the paper (issue 14): the rate is fixed at psi, as for both
+baselines, and the motion is the cheapest of an explicit search with full knowledge of
+the obstacles' nominal motion. It bounds from below what a fixed-rate method can achieve
+in a scenario, so a reduction against it says what rate adaptation saves beyond moving
+well.
+
+The plans searched: wait T_w at the start, then drive along the polyline start -> via ->
+goal at cruise speed v_c, where the via point sits at the middle of the straight path,
+offset d sideways. The grid (``WAITS_S`` x ``OFFSETS_M`` x ``SPEEDS_MPS``) is simulated at
+once with the world's unicycle and a pure-pursuit controller within the robot's input and
+rate limits; each plan costs its motion energy (the paper's Pioneer model) plus its
+communication energy at R = psi in the expected channel (the LOS state from the nominal
+obstacle positions, path loss, no fading). A plan is admissible if it reaches the goal
+within max_duration_s, stays in the workspace and keeps every nominal obstacle centre
+r_safe + safety.margin_m away. The cheapest admissible plan is followed in closed loop by
+the same controller (the safety filter still acts on its commands); with none admissible
+the planner follows the straight plan without waiting (status says so).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.planner.nmpc import PlannerOutput
+from services.settings import Scenario
+from services.types import Command, Observation
+
+WAITS_S = np.arange(0.0, 20.01, 0.5)
+OFFSETS_M = np.arange(-3.0, 3.01, 0.5)
+SPEEDS_MPS = np.array([0.4, 0.6, 0.8, 1.0, 1.2, 1.5])
+LOOKAHEAD_M = 0.6          # pure pursuit: the carrot's distance along the path
+HEADING_GAIN = 2.0         # omega wanted per rad of heading error (1/s)
+
+
+@dataclass(frozen=True)
+class Plans:
+    """Candidate plans as arrays of equal length C."""
+    wait_s: np.ndarray
+    via_xy: np.ndarray          # (C, 2)
+    speed_mps: np.ndarray
+
+
+def _path_point(start, via, goal, s):
+    """Point at arc length s (C,) along start -> via -> goal (clipped to the ends)."""
+    l1 = np.hypot(*(via - start).T)
+    l2 = np.hypot(*(goal - via).T)
+    s = np.clip(s, 0.0, l1 + l2)
+    on_first = s <= l1
+    f1 = np.where(l1 > 0, s / np.where(l1 > 0, l1, 1.0), 0.0)[:, None]
+    f2 = np.where(l2 > 0, (s - l1) / np.where(l2 > 0, l2, 1.0), 1.0)[:, None]
+    return np.where(on_first[:, None], start + f1 * (via - start), via + f2 * (goal - via))
+
+
+def _arc_length_of_closest(start, via, goal, p):
+    """Arc length of the point of the polyline closest to p (C, 2)."""
+    def project(a, b):
+        ab = b - a
+        ll = np.maximum((ab * ab).sum(axis=1), 1e-12)
+        t = np.clip(((p - a) * ab).sum(axis=1) / ll, 0.0, 1.0)
+        q = a + t[:, None] * ab
+        return t * np.sqrt(ll), np.hypot(*(p - q).T)
+    s1, d1 = project(start, via)
+    s2, d2 = project(via, goal)
+    return np.where(d1 <= d2, s1, np.hypot(*(via - start).T) + s2)
+
+
+class _Controller:
+    """Pure pursuit along the plan's polyline after its wait, within the robot's limits."""
+
+    def __init__(self, scenario: Scenario):
+        self.sc = scenario
+        rb = scenario.robot
+        self.dt = scenario.dt_s
+        self.goal = np.array(rb.goal, dtype=float)
+        self.start = np.array(rb.start[:2], dtype=float)
+
+    def command(self, plans: Plans, t_s: float, x, y, th, v, w):
+        """(v, omega) for every plan at time t_s from its state (arrays of length C)."""
+        rb, dt = self.sc.robot, self.dt
+        p = np.column_stack([x, y])
+        C = len(x)
+        start, goal = np.broadcast_to(self.start, (C, 2)), np.broadcast_to(self.goal, (C, 2))
+        s = _arc_length_of_closest(start, plans.via_xy, goal, p)
+        carrot = _path_point(start, plans.via_xy, goal, s + LOOKAHEAD_M)
+        to_goal = np.hypot(*(goal - p).T)
+        error = np.arctan2(carrot[:, 1] - y, carrot[:, 0] - x) - th
+        error = np.arctan2(np.sin(error), np.cos(error))
+        v_want = plans.speed_mps * np.maximum(np.cos(error), 0.0)
+        v_want = np.minimum(v_want, np.sqrt(2.0 * rb.accel_max_mps2 * to_goal))   # stop at the goal
+        w_want = HEADING_GAIN * error
+        waiting = t_s < plans.wait_s
+        v_want = np.where(waiting, 0.0, v_want)
+        w_want = np.where(waiting, 0.0, w_want)
+        v_new = np.clip(v + np.clip(v_want - v, -rb.accel_max_mps2 * dt, rb.accel_max_mps2 * dt),
+                        rb.v_min_mps, rb.v_max_mps)
+        w_new = np.clip(w + np.clip(w_want - w, -rb.alpha_max_radps2 * dt, rb.alpha_max_radps2 * dt),
+                        -rb.omega_max_radps, rb.omega_max_radps)
+        return v_new, w_new
+
+
+def _blocked(x, y, bs, ox, oy, radius):
+    """(C,) NLOS: the segment robot -> BS crosses some obstacle disc (obstacles (O,))."""
+    ex, ey = x[:, None] - bs[0], y[:, None] - bs[1]          # BS -> robot
+    wx, wy = ox[None, :] - bs[0], oy[None, :] - bs[1]
+    ll = np.maximum(ex * ex + ey * ey, 1e-12)
+    t = np.clip((wx * ex + wy * ey) / ll, 0.0, 1.0)
+    return (np.hypot(wx - t * ex, wy - t * ey) < radius[None, :]).any(axis=1)
+
+
+def _power_W(rate_Mbps: float, cnr_dB: np.ndarray, sc: Scenario) -> np.ndarray:
+    ch = sc.channel
+    if rate_Mbps <= 0.0:
+        return np.zeros_like(cnr_dB)
+    return (math.expm1(rate_Mbps / ch.bandwidth_MHz * math.log(2.0)) * math.log(5.0 * ch.p_ber)
+            / -1.5 * np.exp(-cnr_dB * math.log(10.0) / 10.0))
+
+
+def search(scenario: Scenario, plans: Plans | None = None) -> tuple[Plans, dict]:
+    """Simulate every candidate plan in the nominal world; returns the plans and, per plan,
+    admissible, arrival step, motion and communication energy (expected channel)."""
+    sc, rb, ch = scenario, scenario.robot, scenario.channel
+    if plans is None:
+        mid = (np.array(rb.start[:2]) + np.array(rb.goal)) / 2.0
+        path = np.array(rb.goal) - np.array(rb.start[:2])
+        normal = np.array([-path[1], path[0]]) / max(np.hypot(*path), 1e-9)
+        W, D, V = np.meshgrid(WAITS_S, OFFSETS_M, SPEEDS_MPS, indexing="ij")
+        plans = Plans(wait_s=W.ravel(), via_xy=mid + D.ravel()[:, None] * normal,
+                      speed_mps=V.ravel())
+    C, dt = len(plans.wait_s), sc.dt_s
+    ctrl = _Controller(sc)
+    x = np.full(C, rb.start[0], float)
+    y = np.full(C, rb.start[1], float)
+    th = np.full(C, rb.start[2], float)
+    v = np.zeros(C)
+    w = np.zeros(C)
+    ox0 = np.array([o.position[0] for o in sc.obstacles], float)
+    oy0 = np.array([o.position[1] for o in sc.obstacles], float)
+    ovx = np.array([o.velocity[0] for o in sc.obstacles], float)
+    ovy = np.array([o.velocity[1] for o in sc.obstacles], float)
+    radius = np.array([o.radius_m for o in sc.obstacles], float)
+    keep_out = sc.safety.r_safe_m + sc.safety.margin_m
+    x_min, x_max, y_min, y_max = sc.workspace
+    bs = sc.base_station.position
+    psi = sc.buffer.psi_Mbps
+    rolling = 2.0 * rb.friction_mu * rb.mass_kg * rb.gravity_mps2
+    motion, comm = np.zeros(C), np.zeros(C)
+    arrived = np.full(C, -1)
+    ok = np.ones(C, bool)
+    v_prev, w_prev = np.zeros(C), np.zeros(C)
+    for k in range(sc.max_steps):
+        active = arrived < 0
+        if not active.any():
+            break
+        t = k * dt
+        ox, oy = ox0 + ovx * t, oy0 + ovy * t
+        # the state of step k: its link, its clearance, its goal test
+        if len(ox):
+            clearance = np.hypot(x[:, None] - ox[None, :], y[:, None] - oy[None, :]).min(axis=1)
+            ok &= ~active | (clearance >= keep_out)
+            los = ~_blocked(x, y, bs, ox, oy, radius)
+        else:
+            los = np.ones(C, bool)
+        ok &= ~active | ((x >= x_min) & (x <= x_max) & (y >= y_min) & (y <= y_max))
+        done_now = active & (np.hypot(x - rb.goal[0], y - rb.goal[1]) <= rb.goal_tolerance_m)
+        arrived[done_now] = k
+        active &= ~done_now
+        d = np.maximum(np.hypot(x - bs[0], y - bs[1]), ch.min_distance_m)
+        gain = np.where(los, ch.los_C_dB - 10.0 * ch.los_eta * np.log10(d),
+                        ch.nlos_C_dB - 10.0 * ch.nlos_eta * np.log10(d))
+        comm += np.where(active, _power_W(psi, gain - ch.noise_dBm, sc) * dt, 0.0)
+        v, w = ctrl.command(plans, t, x, y, th, v, w)
+        a, beta = (v - v_prev) / dt, (w - w_prev) / dt
+        power = (rb.mass_kg * np.maximum(v * a, 0.0) + rb.inertia_kgm2 * np.maximum(w * beta, 0.0)
+                 + rolling * np.maximum(np.abs(v), np.abs(rb.half_axle_m * w)))
+        motion += np.where(active, power * dt, 0.0)
+        v_prev, w_prev = np.where(active, v, v_prev), np.where(active, w, w_prev)
+        x = np.where(active, x + v * np.cos(th) * dt, x)
+        y = np.where(active, y + v * np.sin(th) * dt, y)
+        th = np.where(active, th + w * dt, th)
+    ok &= arrived >= 0
+    return plans, {"admissible": ok, "arrival_step": arrived, "motion_J": motion, "comm_J": comm}
+
+
+class FixedRatePlanner:
+    """``make_step(obs) -> PlannerOutput``, like NmpcPlanner, for planner.method =
+    'best_fixed_rate' (module docstring)."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        started = time.perf_counter()
+        plans, result = search(scenario)
+        total = result["motion_J"] + result["comm_J"]
+        # Cheapest admissible plan; ties go to the earlier arrival.
+        order = np.lexsort((result["arrival_step"], np.where(result["admissible"], total, np.inf)))
+        best = int(order[0])
+        self.found = bool(result["admissible"][best])
+        if not self.found:   # nothing admissible: the straight plan without waiting
+            best = int(np.flatnonzero((plans.wait_s == 0) & (np.abs(plans.via_xy - (
+                np.array(scenario.robot.start[:2]) + np.array(scenario.robot.goal)) / 2).sum(axis=1)
+                < 1e-9) & np.isclose(plans.speed_mps, scenario.planner.reference_speed_mps))[0])
+        self.plan = Plans(wait_s=plans.wait_s[best:best + 1], via_xy=plans.via_xy[best:best + 1],
+                          speed_mps=plans.speed_mps[best:best + 1])
+        self.expected = {"motion_J": float(result["motion_J"][best]),
+                         "comm_J": float(result["comm_J"][best]),
+                         "arrival_s": float(result["arrival_step"][best]) * scenario.dt_s,
+                         "candidates": len(plans.wait_s),
+                         "admissible": int(result["admissible"].sum()),
+                         "search_ms": (time.perf_counter() - started) * 1e3}
+        self._ctrl = _Controller(scenario)
+
+    def make_step(self, obs: Observation) -> PlannerOutput:
+        started = time.perf_counter()
+        sc, dt, N = self.scenario, self.scenario.dt_s, self.scenario.planner.horizon
+        psi = sc.buffer.psi_Mbps
+        x, y, th = (np.array([obs.pose.x_m]), np.array([obs.pose.y_m]),
+                    np.array([obs.pose.theta_rad]))
+        v, w = np.array([obs.last_command.v_mps]), np.array([obs.last_command.omega_radps])
+        xs, ys, vs, ws = [float(x[0])], [float(y[0])], [], []
+        for j in range(N):   # the plan: the controller rolled out over the horizon
+            v, w = self._ctrl.command(self.plan, obs.t_s + j * dt, x, y, th, v, w)
+            vs.append(float(v[0]))
+            ws.append(float(w[0]))
+            x, y, th = x + v * np.cos(th) * dt, y + v * np.sin(th) * dt, th + w * dt
+            xs.append(float(x[0]))
+            ys.append(float(y[0]))
+        status = ("best_fixed_rate" if self.found else "best_fixed_rate:none_admissible:straight")
+        return PlannerOutput(
+            command=Command(vs[0], ws[0], psi),
+            plan_xy=tuple(zip(xs, ys)),
+            plan_buffer_Mb=tuple([float(obs.buffer_Mb)] * (N + 1)),
+            plan_rate_Mbps=tuple([psi] * N), plan_v_mps=tuple(vs), plan_omega_radps=tuple(ws),
+            solve_ms=(time.perf_counter() - started) * 1e3, iterations=0, status=status,
+            success=True)

@@ -1,0 +1,46 @@
+"""best_fixed_rate: the cheapest admissible plan of the search, followed in closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from orchestrator.inprocess import run_inprocess
+from orchestrator.scenario import load_scenario
+from services.planner.fixed_rate import FixedRatePlanner, Plans, search
+from tests import helpers
+from tests.helpers import SCENARIOS
+
+
+def test_the_planner_follows_the_cheapest_admissible_plan_of_the_grid():
+    sc, _ = load_scenario(SCENARIOS / "scenario1.toml", [("planner.method", "best_fixed_rate")])
+    plans, result = search(sc)
+    total = np.where(result["admissible"], result["motion_J"] + result["comm_J"], np.inf)
+    assert result["admissible"].sum() > 100 and np.isfinite(total.min())
+    planner = FixedRatePlanner(sc)
+    assert planner.found
+    assert planner.expected["motion_J"] + planner.expected["comm_J"] == pytest.approx(total.min())
+    # No admissible plan costs less: the straight one without waiting included.
+    straight = (plans.wait_s == 0) & np.isclose(plans.speed_mps, 0.8) & np.all(
+        np.isclose(plans.via_xy, (np.array(sc.robot.start[:2]) + np.array(sc.robot.goal)) / 2), axis=1)
+    assert straight.sum() == 1 and total[straight][0] >= total.min()
+
+
+def test_a_plan_through_an_obstacle_or_out_of_time_is_not_admissible():
+    sc = helpers.scenario(obstacles=[{"position": [5.0, 5.0], "velocity": [0.0, 0.0],
+                                      "noise_std_m": 0.0}], max_duration_s=30.0)
+    mid = np.array([[5.0, 5.0], [5.0, 7.0], [5.0, 5.0]])
+    plans = Plans(wait_s=np.array([0.0, 0.0, 25.0]), via_xy=mid, speed_mps=np.array([0.8, 0.8, 0.8]))
+    _, result = search(sc, plans)
+    # straight through the obstacle: no; around it 2 m to the side: yes; waiting 25 s: too late
+    assert list(result["admissible"]) == [False, True, False]
+
+
+def test_closed_loop_run_matches_the_searched_plan():
+    """With the noise and the filter in the loop the run costs what the search expected."""
+    sc, _ = load_scenario(SCENARIOS / "scenario1.toml", [("planner.method", "best_fixed_rate")])
+    planner = FixedRatePlanner(sc)
+    s = run_inprocess(sc).summary
+    assert s["reached_goal"] and s["collisions"] == 0 and s["lost_Mb"] == 0
+    assert s["motion_energy_J"] == pytest.approx(planner.expected["motion_J"], rel=0.02)
+    assert s["duration_s"] == pytest.approx(planner.expected["arrival_s"], abs=0.5)
