@@ -406,7 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Draw, from the MCAP traces alone (every trace.mcap below DIR), "
                                       "trajectory snapshots over the CNR map (Fig. 2), transmit power, "
                                       "buffer and LOS over time (Fig. 3) and, for runs that differ in "
-                                      "psi, trajectories per psi (Fig. 4). Writes DIR/figures/*.png.")
+                                      "psi, trajectories per psi (Fig. 4) and, for a directory with several "
+                                      "methods of a scenario, total energy against time to goal "
+                                      "for every run (fig5). Writes DIR/figures/*.png.")
     plot.add_argument("directory", help="a run, compare or sweep directory")
     plot.add_argument("--all-seeds", action="store_true",
                       help="figures for every seed (default: the lowest seed per scenario)")

@@ -58,6 +58,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from orchestrator import metrics  # noqa: E402
 from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
 from services import protocol as p  # noqa: E402
 from services.settings import METHODS, ChannelSettings, Scenario  # noqa: E402
@@ -150,6 +151,7 @@ class RunTrace:
     obstacle_radius_m: np.ndarray  # (M,)
     los: np.ndarray                # (K,) 1.0 / 0.0, NaN where channel/link is missing
     tx_power_W: np.ndarray         # (K,) NaN where channel/tx is missing
+    summary: dict                  # orchestrator/metrics.py's summary, from the trace
     label: str = ""
     colour: str = "#ffffff"
     linestyle: str = "-"
@@ -201,8 +203,11 @@ def load_run(trace: Path) -> RunTrace:
     links: dict[int, dict] = {}
     txs: dict[int, dict] = {}
     wanted = {p.WORLD_STATE: states, p.CHANNEL_LINK: links, p.CHANNEL_TX: txs}
+    messages = []
     for key, _log_time, msg in read_messages(trace):
-        table = wanted.get(p.topic_of(run_id, key))
+        topic = p.topic_of(run_id, key)
+        messages.append((topic, msg))
+        table = wanted.get(topic)
         if table is not None:
             table[msg["step"]] = msg
     if not states:
@@ -227,7 +232,8 @@ def load_run(trace: Path) -> RunTrace:
         lost_Mb=np.array([s["lost_Mb"] for s in ordered]),
         obstacle_ids=ids, obstacles_xy=obstacles, obstacle_radius_m=radius,
         los=np.array([float(links[k]["los"]) if k in links else nan for k in steps]),
-        tx_power_W=np.array([txs[k]["tx_power_W"] if k in txs else nan for k in steps]))
+        tx_power_W=np.array([txs[k]["tx_power_W"] if k in txs else nan for k in steps]),
+        summary=metrics.summarize(scenario, messages))
 
 
 def _flatten(value, prefix: str = "") -> dict[str, object]:
@@ -667,15 +673,20 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
             warnings.warn(f"skipping {trace}: {exc.__class__.__name__}: {exc}", stacklevel=2)
     if not runs:
         raise ValueError(f"no readable trace below {directory}")
+    out = Path(out) if out is not None else directory / "figures"
+    energy_time = []
+    for name in sorted({r.scenario.name for r in runs}):
+        same = [r for r in runs if r.scenario.name == name]
+        if len({r.method for r in same}) >= 2:
+            energy_time.append((name, same))
     groups = group_runs(runs)
     if not all_seeds:
         lowest: dict[str, int] = {}
         for g in groups:
             lowest[g.name] = min(lowest.get(g.name, g.seed), g.seed)
         groups = [g for g in groups if g.seed == lowest[g.name]]
-    out = Path(out) if out is not None else directory / "figures"
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written = [figure_energy_time(name, same, out) for name, same in energy_time]
     for g in groups:
         written.append(figure_snapshots(g, out, times_s))
         written.append(figure_timeseries(g, out))
@@ -683,6 +694,36 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
         if psi is not None:
             written.append(psi)
     return written
+
+
+def figure_energy_time(name: str, runs: Sequence[RunTrace], out: Path) -> Path:
+    """Total energy against time to goal: one point per run and method (every seed), the
+    mean of each method as a large marker. Energies under 'report' when the runs have it
+    (a compare directory has both policies), else under the policy they have."""
+    policies = {r.scenario.channel.power_policy for r in runs}
+    policy = "report" if "report" in policies else sorted(policies)[0]
+    chosen = [r for r in runs if r.scenario.channel.power_policy == policy]
+    fig, ax = plt.subplots(figsize=(8.5, 6.0), layout="constrained")
+    for method in [m for m in METHOD_ORDER if any(r.method == m for r in chosen)]:
+        mine = [r for r in chosen if r.method == method]
+        t = np.array([r.summary["duration_s"] for r in mine])
+        e = np.array([r.summary["total_energy_J"] for r in mine])
+        colour = METHOD_COLOURS.get(method, "#ffffff")
+        ax.scatter(t, e, s=22, color=colour, alpha=0.6, edgecolors="#333333", linewidths=0.5)
+        reached = sum(r.summary["reached_goal"] for r in mine)
+        ax.scatter([t.mean()], [e.mean()], s=180, marker="D", color=colour, edgecolors="black",
+                   linewidths=1.2, zorder=3,
+                   label=f"{METHOD_NAMES.get(method, method)}: mean {e.mean():.1f} J, "
+                         f"{t.mean():.1f} s ({len(mine)} runs, {reached} reached the goal)")
+    ax.set_xlabel("time to goal (s; the run's duration if it did not reach the goal)")
+    ax.set_ylabel(f"total energy (J, '{policy}' power policy)")
+    ax.set_title(f"{name}: energy against time to goal, one point per run")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    path = out / f"fig5_energy_vs_time_{_slug(name)}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,7 @@ the vectorised LOS/CNR map is checked against the channel model's scalar functio
 from __future__ import annotations
 
 import math
+import json
 import os
 import shutil
 from pathlib import Path
@@ -137,9 +138,17 @@ def test_plot_compare_directory(traces, tmp_path):
     shutil.copytree(traces / "compare", compare)
     written = plots.plot_directory(compare)
     names = sorted(f.name for f in written)
-    assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png"]
+    assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png",
+                     "fig5_energy_vs_time_scenario1.png"]
     assert all(path.parent == compare / "figures" for path in written)
     by_name = {f.name: f for f in written}
+    _check_png(by_name["fig5_energy_vs_time_scenario1.png"], (700, 1100), (500, 800))
+    # Its points are the runs' summaries, recomputed from the traces alone.
+    for run_dir in ("proposed", "motion"):
+        run = plots.load_run(compare / run_dir / "trace.mcap")
+        recorded = json.loads((compare / run_dir / "summary.json").read_text())
+        assert run.summary["total_energy_J"] == recorded["total_energy_J"]
+        assert run.summary["duration_s"] == recorded["duration_s"]
     # Fig. 2: two rows (methods) x four columns; Fig. 3: three stacked panels.
     _check_png(by_name["fig2_snapshots_scenario1_seed1.png"], (1200, 2200), (700, 1300))
     _check_png(by_name["fig3_timeseries_scenario1_seed1.png"], (1100, 1800), (800, 1400))
@@ -162,7 +171,7 @@ def test_plot_psi_sweep_at_any_depth(traces):
     written = plots.plot_directory(traces)
     names = sorted(f.name for f in written)
     assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png",
-                     "fig4_psi_scenario1_proposed_seed1.png"]
+                     "fig4_psi_scenario1_proposed_seed1.png", "fig5_energy_vs_time_scenario1.png"]
     by_name = {f.name: f for f in written}
     _check_png(by_name["fig2_snapshots_scenario1_seed1.png"], (1200, 2200), (1000, 1800))
     _check_png(by_name["fig4_psi_scenario1_proposed_seed1.png"], (1200, 2200), (400, 900))
