@@ -32,7 +32,7 @@ SITE_LIMIT_M = 1e4
 MAX_SPECTRAL_EFFICIENCY = 64.0
 #: planner.method: the proposed method first, then the paper's two baselines (Sec. V), then
 #: the reference policies beyond the paper (services/planner/fixed_rate.py).
-METHODS = ("proposed", "motion_baseline", "comm_baseline", "best_fixed_rate")
+METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only", "best_fixed_rate")
 BASELINES = METHODS[1:]
 
 class ScenarioError(ValueError):
@@ -198,7 +198,9 @@ class ChannelSettings:
 class PlannerSettings:
     """NMPC of Sec. IV-A with the paper's weights (docs/model.md)."""
     method: str = _f("proposed", "'proposed' (R free), 'motion_baseline' (no communication "
-                                 "terms, R = psi), 'comm_baseline' (full NMPC, R = psi), 'best_fixed_rate' (R = psi, "
+                                 "terms, R = psi), 'comm_baseline' (full NMPC, R = psi), 'rate_only' (the motion "
+                                 "baseline's motion, the proposed method's rates along it), "
+                                 "'best_fixed_rate' (R = psi, "
                                  "the cheapest of a searched grid of wait-then-drive plans "
                                  "with the nominal obstacle motion known: a bound on any "
                                  "fixed-rate method)",
@@ -445,7 +447,8 @@ class Scenario:
                                 f"at most {MAX_SPECTRAL_EFFICIENCY:g} bit/s/Hz x channel.bandwidth_MHz "
                                 f"= {MAX_SPECTRAL_EFFICIENCY * self.channel.bandwidth_MHz:g} Mbps "
                                 f"(spectral efficiency; here {efficiency:.3g})")
-        if self.planner.method != "proposed" and self.buffer.psi_Mbps > self.channel.rate_max_Mbps:
+        if self.planner.method in BASELINES[:2] + ("best_fixed_rate",) \
+                and self.buffer.psi_Mbps > self.channel.rate_max_Mbps:
             raise ScenarioError("buffer.psi_Mbps", self.buffer.psi_Mbps,
                                 "the baselines send at R = psi: psi must not exceed "
                                 f"channel.rate_max_Mbps = {self.channel.rate_max_Mbps}")

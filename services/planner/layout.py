@@ -57,6 +57,10 @@ class DecisionLayout:
         """c_j = [du_j, s_j], j = 0..N-1."""
         return w[j * self.n_stage + self.nx:(j + 1) * self.n_stage]
 
+    def input_copy_index(self, j: int, i: int) -> int:
+        """Index in w of component i of u_j (its copy in x_{j+1}), j = 0..N-1."""
+        return (j + 1) * self.n_stage + NZ + i
+
     @staticmethod
     def z(x):
         return x[0:NZ]

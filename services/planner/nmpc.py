@@ -292,10 +292,16 @@ class NmpcPlanner:
         self._fallback_inputs: np.ndarray | None = None
         # Full predicted input sequence [v, omega, R_Mbps] (N x 3) of the last solve.
 
-    def make_step(self, obs: Observation) -> PlannerOutput:
-        """Solve the NMPC at the observed state and return u_0 and the plan."""
+    def make_step(self, obs: Observation, motion: tuple | None = None) -> PlannerOutput:
+        """Solve the NMPC at the observed state and return u_0 and the plan.
+
+        ``motion = (v_j, omega_j)`` for j = 0..N-1 pins the motion (method 'rate_only':
+        only the rates are optimised along a given motion plan); the pins are brought
+        within the input bounds and rate limits from the last command first."""
         params = self._parameters(obs)
         lbx, ubx = self._variable_bounds(obs)
+        if motion is not None:
+            self._pin_motion(lbx, ubx, obs, motion)
         cold = self._guess is None
         if not cold:
             x0, lam_x0, lam_g0 = self._guess
@@ -669,6 +675,17 @@ class NmpcPlanner:
                 obstacle_rows.append([obs.pose.x_m + 1e3, obs.pose.y_m, 0.0, 0.0, 0.0, 0.0])
         return self.params.pack(self._initial_state(obs), self._previous_input(obs),
                                 self.reference_positions(obs.t_s), self._goal, obstacle_rows)
+
+    def _pin_motion(self, lbx, ubx, obs: Observation, motion: tuple) -> None:
+        v_prev, w_prev = obs.last_command.v_mps, obs.last_command.omega_radps
+        for j, (v, w) in enumerate(zip(*motion)):
+            v = min(max(v, v_prev - self.input_step[0], self.input_lo[0]),
+                    v_prev + self.input_step[0], self.input_hi[0])
+            w = min(max(w, w_prev - self.input_step[1], self.input_lo[1]),
+                    w_prev + self.input_step[1], self.input_hi[1])
+            for i, value in ((0, v), (1, w)):
+                lbx[self.layout.input_copy_index(j, i)] = ubx[self.layout.input_copy_index(j, i)] = value
+            v_prev, w_prev = v, w
 
     def _variable_bounds(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         x_min, x_max, y_min, y_max = self.scenario.workspace
