@@ -8,6 +8,7 @@ import pytest
 from orchestrator.inprocess import run_inprocess
 from orchestrator.scenario import load_scenario
 from services.planner.fixed_rate import FixedRatePlanner, Plans, search
+from services.types import Command, Observation, Pose
 from tests import helpers
 from tests.helpers import SCENARIOS
 
@@ -44,3 +45,41 @@ def test_closed_loop_run_matches_the_searched_plan():
     assert s["reached_goal"] and s["collisions"] == 0 and s["lost_Mb"] == 0
     assert s["motion_energy_J"] == pytest.approx(planner.expected["motion_J"], rel=0.02)
     assert s["duration_s"] == pytest.approx(planner.expected["arrival_s"], abs=0.5)
+
+
+def test_the_searchs_channel_arithmetic_is_the_channel_models():
+    """The search evaluates the channel over arrays; it must agree with the channel model's
+    scalar functions, which the simulated world uses."""
+    import math
+
+    from services.channel import model as cm
+    from services.planner import fixed_rate as fr
+    from services.types import Obstacle  # noqa: PLC0415
+    sc, _ = load_scenario(SCENARIOS / "scenario2.toml")
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(0, 10, 200), rng.uniform(0, 10, 200)
+    ox, oy = rng.uniform(0, 10, 5), rng.uniform(0, 10, 5)
+    radius = np.full(5, 0.6)
+    bs = sc.base_station.position
+    blocked = fr._blocked(x, y, bs, ox, oy, radius)
+    obstacles = [Obstacle(i, ox[i], oy[i], 0.0, 0.0, 0.6) for i in range(5)]
+    expected = [not cm.line_of_sight(a, b, bs, obstacles) for a, b in zip(x, y)]
+    assert list(blocked) == expected and 10 < sum(expected) < 190
+    cnr = rng.uniform(-20, 70, 50)
+    power = fr._power_W(sc.buffer.psi_Mbps, cnr, sc)
+    for c, pw in zip(cnr, power):
+        assert pw == pytest.approx(cm.required_power_W(sc.buffer.psi_Mbps, c, sc.channel), rel=1e-12)
+    d = math.hypot(3.0, 4.0)
+    assert cm.path_gain_dB(d, False, sc.channel) == pytest.approx(
+        sc.channel.nlos_C_dB - 10 * sc.channel.nlos_eta * math.log10(d))
+
+
+def test_without_an_admissible_plan_it_follows_the_straight_one():
+    # An obstacle standing on the goal's doorstep for the whole mission: no plan is admissible.
+    sc = helpers.scenario(obstacles=[{"position": [9.0, 5.0], "velocity": [0.0, 0.0],
+                                      "noise_std_m": 0.0}], max_duration_s=20.0)
+    planner = FixedRatePlanner(sc)
+    assert not planner.found and planner.expected["admissible"] == 0
+    assert planner.plan.wait_s[0] == 0.0 and list(planner.plan.via_xy[0]) == [5.0, 5.0]
+    obs = Observation(0, 0.0, Pose(0.5, 5.0, 0.0), 400.0, Command(0.0, 0.0, 500.0), ())
+    assert planner.make_step(obs).status == "best_fixed_rate:none_admissible:straight"

@@ -104,6 +104,9 @@ class _Controller:
         return v_new, w_new
 
 
+# The channel model of services/channel/model.py over arrays of plans (its scalar functions
+# would take ~1 s more per search); tests/test_fixed_rate.py checks that the two agree.
+
 def _blocked(x, y, bs, ox, oy, radius):
     """(C,) NLOS: the segment robot -> BS crosses some obstacle disc (obstacles (O,))."""
     ex, ey = x[:, None] - bs[0], y[:, None] - bs[1]          # BS -> robot
@@ -200,17 +203,22 @@ class FixedRatePlanner:
         order = np.lexsort((result["arrival_step"], np.where(result["admissible"], total, np.inf)))
         best = int(order[0])
         self.found = bool(result["admissible"][best])
-        if not self.found:   # nothing admissible: the straight plan without waiting
-            best = int(np.flatnonzero((plans.wait_s == 0) & (np.abs(plans.via_xy - (
-                np.array(scenario.robot.start[:2]) + np.array(scenario.robot.goal)) / 2).sum(axis=1)
-                < 1e-9) & np.isclose(plans.speed_mps, scenario.planner.reference_speed_mps))[0])
-        self.plan = Plans(wait_s=plans.wait_s[best:best + 1], via_xy=plans.via_xy[best:best + 1],
-                          speed_mps=plans.speed_mps[best:best + 1])
+        if self.found:
+            self.plan = Plans(wait_s=plans.wait_s[best:best + 1],
+                              via_xy=plans.via_xy[best:best + 1],
+                              speed_mps=plans.speed_mps[best:best + 1])
+        else:   # nothing admissible: the straight plan without waiting, at the reference speed
+            mid = (np.array(scenario.robot.start[:2]) + np.array(scenario.robot.goal)) / 2.0
+            self.plan = Plans(wait_s=np.zeros(1), via_xy=mid[None, :],
+                              speed_mps=np.array([scenario.planner.reference_speed_mps]))
+        candidates, admissible = len(plans.wait_s), int(result["admissible"].sum())
+        if not self.found:   # what the search expects of the plan actually followed
+            _, result = search(scenario, self.plan)
+            best = 0
         self.expected = {"motion_J": float(result["motion_J"][best]),
                          "comm_J": float(result["comm_J"][best]),
                          "arrival_s": float(result["arrival_step"][best]) * scenario.dt_s,
-                         "candidates": len(plans.wait_s),
-                         "admissible": int(result["admissible"].sum()),
+                         "candidates": candidates, "admissible": admissible,
                          "search_ms": (time.perf_counter() - started) * 1e3}
         self._ctrl = _Controller(scenario)
 
