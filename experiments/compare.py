@@ -118,17 +118,20 @@ def _fmt(e: dict, digits: int = 1) -> str:
 
 
 def format_table(agg: dict, title: str, methods: Sequence[str] = METHODS) -> str:
-    widths = [34] + [30] * len(methods)
-    line = lambda cells: "".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()
-    out = [title, line(["metric (mean ± 95% CI, median)", *methods]),
-           "-" * (sum(widths[:1 + len(methods)]) - 4)]
+    rows = [["metric (mean ± 95% CI, median)", *methods]]
     for name, label, unit, policy in TABLE_ROWS:
         digits = 0 if unit in ("", "Mb") else (2 if unit == "ms" else 1)
         cells = [f"{label}" + (f" [{unit}]" if unit else "")]
         cells += [_fmt(agg["table"][m][f"{name}@{policy}"], digits) for m in methods]
-        out.append(line(cells))
-    out.append(line(["reached goal (runs)", *[f"{agg['table'][m]['reached_goal']}/{agg['table'][m]['runs']}"
-                                            for m in methods]]))
+        rows.append(cells)
+    rows.append(["reached goal (runs)", *[f"{agg['table'][m]['reached_goal']}/{agg['table'][m]['runs']}"
+                                        for m in methods]])
+    # 34 / 30 characters, wider where a cell needs it: columns never run into each other.
+    widths = [max(34 if i == 0 else 30, *(len(str(r[i])) + 2 for r in rows))
+              for i in range(1 + len(methods))]
+    line = lambda cells: "".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()
+    out = [title, line(rows[0]), "-" * (sum(widths) - 4)]
+    out += [line(r) for r in rows[1:]]
     for baseline, red in agg["reductions"].items():
         worse = f"; proposed worse in {len(red['proposed_worse_in'])} run(s)" if red["proposed_worse_in"] else \
             "; proposed better in every run"
