@@ -128,6 +128,10 @@ def cmd_run(args) -> int:
     from orchestrator.scenario import read_text
     text = read_text(args.scenario)
     progress = None if args.quiet else format_progress(scenario)
+    from orchestrator.offline_targets import needs_targets
+    if needs_targets(scenario) and not args.quiet:
+        print("offline_optimum: running the proposed method first (in-process) for the arrival "
+              "time and delivery to match", file=sys.stderr)
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
                           spawn_services=not (args.external_services or args.zenoh_config),

@@ -35,6 +35,8 @@ TABLE_ROWS = (
     ("drain_energy_J", "drain energy", "J", "report"),
     ("power_violations", "power violations (steps)", "", "report"),
     ("nlos_tx_steps", "NLOS transmit steps", "", "report"),
+    ("reverse_m", "driven in reverse", "m", "report"),
+    ("slow_away_s", "below 0.1 m/s mid-course", "s", "report"),
     ("collisions", "collision steps", "", "report"),
     ("cbf_interventions", "CBF interventions", "", "report"),
     ("solve_ms.median", "solve time (median per run)", "ms", "report"),
@@ -47,7 +49,7 @@ CSV_FIELDS = ("scenario", "method", "power_policy", "seed", "status", "reached_g
               "comm_energy_expected_J", "sent_Mb", "energy_per_delivered_Gb_J", "lost_Mb",
               "final_buffer_Mb", "drain_energy_J", "max_buffer_Mb", "min_buffer_Mb",
               "power_violations", "max_tx_power_W", "nlos_steps", "nlos_tx_steps",
-              "min_clearance_m", "collisions", "cbf_interventions", "deadline_misses",
+              "reverse_m", "slow_away_s", "min_clearance_m", "collisions", "cbf_interventions", "deadline_misses",
               "solve_ms_median", "solve_ms_p95", "solve_ms_max", "out_dir")
 
 

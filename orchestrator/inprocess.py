@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from orchestrator import metrics
+from orchestrator.offline_targets import with_offline_targets
 from services import protocol as p
 from services.component import Component, Scheduler
 from services.registry import build_component
@@ -30,6 +31,7 @@ class InProcessRun:
 def run_inprocess(scenario: Scenario, components: Sequence[Component] | None = None,
                   on_step: Callable[[int, dict], None] | None = None,
                   max_steps: int | None = None) -> InProcessRun:
+    scenario = with_offline_targets(scenario)
     if components is None:
         components = [build_component(name, scenario) for name in p.SERVICES]
     schedulers = [Scheduler(c) for c in components]

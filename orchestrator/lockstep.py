@@ -42,6 +42,7 @@ import zenoh
 
 from orchestrator import metrics
 from orchestrator.recorder import Recorder
+from orchestrator.offline_targets import with_offline_targets
 from services import dataflow, threads
 from services import protocol as p
 from services.runtime import zenoh_config
@@ -152,7 +153,10 @@ class Lockstep:
                  run_id: str | None = None, port: int | None = None,
                  progress: Callable[[int, dict], None] | None = None,
                  spawn_services: bool = True, zenoh_config_file: str | None = None):
-        self.scenario = scenario
+        try:   # offline_optimum: its targets come from the proposed run (recorded with the run)
+            self.scenario = with_offline_targets(scenario)
+        except ValueError as exc:
+            raise RunError(str(exc)) from None
         self.scenario_text = scenario_text
         self.out_dir = Path(out_dir)
         self.run_id = p.check_run_id(run_id or new_run_id(scenario))

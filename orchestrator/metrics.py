@@ -10,6 +10,10 @@ look cheap by arriving full (docs/model.md, "Energy"). This is the energy to sen
 buffer at the hardware rate in the channel expected at the final position (expected gain,
 no fading, with the final step's LOS state), sensors off.
 
+``reverse_m`` and ``slow_away_s`` say whether a method detours or hovers: the distance
+driven in reverse, and the time spent below 0.1 m/s farther than 0.5 m from the start and
+the goal (motion_quality).
+
 Fair accounting beside the energies: ``sent_Mb`` is what was delivered by arrival,
 ``energy_per_delivered_Gb_J`` the total energy over it, and ``comm_energy_expected_J`` the
 communication energy of the same rates sent over the same geometry without the fading
@@ -49,6 +53,30 @@ def at_goal(scenario: Scenario, state_msg: dict) -> bool:
     r = state_msg["robot"]
     gx, gy = scenario.robot.goal
     return math.hypot(r["x_m"] - gx, r["y_m"] - gy) <= scenario.robot.goal_tolerance_m
+
+
+#: Within this distance of the start or the goal, driving slowly is starting or arriving.
+NEAR_ENDPOINT_M = 0.5
+#: Below this speed the robot counts as waiting or creeping.
+SLOW_SPEED_MPS = 0.1
+
+
+def motion_quality(scenario: Scenario, states: list[dict], cmds: list[dict]) -> tuple[float, float]:
+    """How the robot moved, from the applied commands: the distance driven in reverse
+    (sum of |v_k| dt over v_k < 0) and the time spent below SLOW_SPEED_MPS farther than
+    NEAR_ENDPOINT_M from both the start and the goal (hovering or waiting mid-course)."""
+    dt = scenario.dt_s
+    sx, sy = scenario.robot.start[:2]
+    gx, gy = scenario.robot.goal
+    reverse_m = sum(-c["v_mps"] * dt for c in cmds if c["v_mps"] < 0.0)
+    slow_away_s = 0.0
+    for s, c in zip(states, cmds):   # state k is where command k is applied
+        x, y = s["robot"]["x_m"], s["robot"]["y_m"]
+        away = (math.hypot(x - sx, y - sy) > NEAR_ENDPOINT_M
+                and math.hypot(x - gx, y - gy) > NEAR_ENDPOINT_M)
+        if away and abs(c["v_mps"]) < SLOW_SPEED_MPS:
+            slow_away_s += dt
+    return reverse_m, slow_away_s
 
 
 def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
@@ -95,6 +123,8 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
     drain_time_s = final["buffer_Mb"] / ch.rate_max_Mbps if ch.rate_max_Mbps > 0 else math.inf
     drain = required_power_W(ch.rate_max_Mbps, expected_cnr, ch) * drain_time_s
 
+    reverse_m, slow_away_s = motion_quality(scenario, states, cmds)
+
     last = steps[max(steps)]
     rejected = {svc: dict(last[p.bus_stats(svc)]["rejected_by_topic"])
                 for svc in p.SERVICES if p.bus_stats(svc) in last}
@@ -125,6 +155,8 @@ def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
         "max_tx_power_W": max((t["tx_power_W"] for t in txs), default=0.0),
         "nlos_steps": sum(1 for lk in links if not lk["los"]),
         "nlos_tx_steps": sum(1 for lk, t in zip(links, txs) if not lk["los"] and t["rate_sent_Mbps"] > 0),
+        "reverse_m": reverse_m,
+        "slow_away_s": slow_away_s,
         "min_clearance_m": min(clearances),
         "collisions": sum(1 for c in clearances if c < r_safe),
         "cbf_interventions": sum(1 for c in cmds if c["intervened"]),

@@ -31,8 +31,10 @@ SITE_LIMIT_M = 1e4
 #: rate_max_Mbps / bandwidth_MHz, bit/s/Hz (see Scenario._check_consistency).
 MAX_SPECTRAL_EFFICIENCY = 64.0
 #: planner.method: the proposed method first, then the paper's two baselines (Sec. V), then
-#: the reference policies beyond the paper (services/planner/fixed_rate.py).
-METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only", "best_fixed_rate")
+#: the reference policies beyond the paper (services/planner/rate_only.py, fixed_rate.py,
+#: offline.py).
+METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only", "best_fixed_rate",
+           "offline_optimum")
 BASELINES = METHODS[1:]
 
 class ScenarioError(ValueError):
@@ -203,7 +205,10 @@ class PlannerSettings:
                                  "'best_fixed_rate' (R = psi, "
                                  "the cheapest of a searched grid of wait-then-drive plans "
                                  "with the nominal obstacle motion known: a bound on any "
-                                 "fixed-rate method)",
+                                 "fixed-rate method), 'offline_optimum' (one optimal-control "
+                                 "problem over the whole mission with the noise-free obstacle "
+                                 "trajectories known, arriving with the proposed run and "
+                                 "delivering as much: a lower bound for the proposed NMPC)",
                      choices=METHODS)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
     input_weights: tuple[float, float, float] = _f(
@@ -222,6 +227,12 @@ class PlannerSettings:
                              lo=0.0, hi=1e6)
     reference_speed_mps: float = _f(0.8, "speed at which the reference waypoints advance "
                                          "along the straight start-goal path", lo=0.01, hi=5.0)
+    reference_indexing: str = _f("clock", "how the waypoints advance: 'clock' (p_j^ref at v_ref (t_k + "
+                                          "j dt) from the start: the reference runs on when the "
+                                          "robot waits) or 'progress' (at v_ref j dt ahead of the "
+                                          "robot's projection on the path: the reference waits "
+                                          "with it); the same for every method",
+                                 choices=("clock", "progress"))
     los_sharpness_per_m: float = _f(20.0, "slope of the smooth LOS indicator (sigmoid of the "
                                           "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
     blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "
@@ -289,6 +300,15 @@ class PlannerSettings:
                "An option the solver does not know stops the planner at its start, with "
                "the solver's message in logs/planner.log",
         "options_prefixes": ("ipopt.", "hpipm.")})
+    offline_arrival_s: float = _f(0.0, "offline_optimum: the arrival time K dt of the whole-mission "
+                                       "problem; 0 = the proposed method's run of the same scenario "
+                                       "and seed, which the run performs first in-process and "
+                                       "records here (orchestrator/offline_targets.py)",
+                                  lo=0.0, hi=1e5)
+    offline_final_buffer_Mb: float = _f(1e9, "offline_optimum: the plan arrives with at most this "
+                                             "much buffered (set with offline_arrival_s = 0 to the "
+                                             "proposed run's final buffer: it delivers as much)",
+                                        lo=0.0, hi=1e12)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
                                         "after reset()): from no warm start the nonconvex "
                                         "problem can need a few hundred iterations",

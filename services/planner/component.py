@@ -25,6 +25,9 @@ class PlannerComponent(Component):
         if scenario.planner.method == "best_fixed_rate":
             from services.planner.fixed_rate import FixedRatePlanner
             self.planner = FixedRatePlanner(scenario)
+        elif scenario.planner.method == "offline_optimum":
+            from services.planner.offline import OfflineOptimumPlanner
+            self.planner = OfflineOptimumPlanner(scenario)
         elif scenario.planner.method == "rate_only":
             from services.planner.rate_only import RateOnlyPlanner
             self.planner = RateOnlyPlanner(scenario)

@@ -46,9 +46,11 @@ Methods (Sec. V)
 Interpretation decisions (besides those of docs/model.md)
 - The plan keeps the buffer m_L = planner.buffer_margin_Mb below L_max: rates under the
   deadband are sent as 0, which leaves a little more in the real buffer than planned.
-- Reference path: the straight segment start -> goal, time-indexed from the mission start:
-  p_j^ref = start + min(v_ref (t_k + j dt), |goal - start|) * unit(goal - start), with
-  t_k = obs.t_s. The reference therefore keeps moving when the robot lags (a detour).
+- Reference path: the straight segment start -> goal, p_j^ref = start + s_j unit(goal - start)
+  with s_j clipped to [0, |goal - start|]. planner.reference_indexing = 'clock': s_j =
+  v_ref (t_k + j dt), t_k = obs.t_s, so the reference keeps moving when the robot lags (a
+  detour or a wait); 'progress': s_j = s_0 + v_ref j dt from the robot's projection s_0
+  on the path, so the reference waits with the robot.
 - l_a follows the paper's index range (j = 0..N-2: no cost on u_0 - u_prev); the rate
   limit on u_0 - u_prev is a hard constraint.
 - The obstacle, buffer and workspace constraints apply from j = 1: z_0 is measured and
@@ -406,10 +408,20 @@ class NmpcPlanner:
         return w, lam_x, lam_g, True, status, qp_iterations
 
     # ------------------------------------------------------------------ reference
-    def reference_positions(self, t_s: float) -> np.ndarray:
-        """Waypoints p_j^ref, j = 0..N, time-indexed from the mission start (N+1 x 2)."""
-        s = self.scenario.planner.reference_speed_mps * (t_s + self.dt * np.arange(self.N + 1))
-        s = np.clip(s, 0.0, self._path_length_m)
+    def reference_positions(self, obs: Observation) -> np.ndarray:
+        """Waypoints p_j^ref, j = 0..N (N+1 x 2), at arc length s_j along the path:
+
+        clock:     s_j = v_ref (t_k + j dt)
+        progress:  s_j = s_0 + v_ref j dt, s_0 = <p_k - start, unit(goal - start)>
+        both clipped to [0, |goal - start|]."""
+        pl = self.scenario.planner
+        ahead = pl.reference_speed_mps * self.dt * np.arange(self.N + 1)
+        if pl.reference_indexing == "progress":
+            offset = np.array([obs.pose.x_m, obs.pose.y_m]) - self._ref_start
+            s0 = float(np.clip(offset @ self._path_unit, 0.0, self._path_length_m))
+        else:
+            s0 = pl.reference_speed_mps * obs.t_s
+        s = np.clip(s0 + ahead, 0.0, self._path_length_m)
         return self._ref_start[None, :] + s[:, None] * self._path_unit[None, :]
 
     def expected_cnr_dB(self, obs: Observation, x_m: float, y_m: float) -> float:
@@ -674,7 +686,7 @@ class NmpcPlanner:
             else:
                 obstacle_rows.append([obs.pose.x_m + 1e3, obs.pose.y_m, 0.0, 0.0, 0.0, 0.0])
         return self.params.pack(self._initial_state(obs), self._previous_input(obs),
-                                self.reference_positions(obs.t_s), self._goal, obstacle_rows)
+                                self.reference_positions(obs), self._goal, obstacle_rows)
 
     def _pin_motion(self, lbx, ubx, obs: Observation, motion: tuple) -> None:
         v_prev, w_prev = obs.last_command.v_mps, obs.last_command.omega_radps
@@ -728,7 +740,7 @@ class NmpcPlanner:
         """
         u = np.clip(self._previous_input(obs), self.input_lo, self.input_hi)
         u = np.array([u[0], u[1], u[2] if self.rate_is_free else self.psi_Gbps])
-        ref = self.reference_positions(obs.t_s)
+        ref = self.reference_positions(obs)
         z = self._initial_state(obs)
         inputs = np.empty((self.N, self.nu))
         for j in range(self.N):

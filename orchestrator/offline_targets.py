@@ -1,0 +1,36 @@
+"""The targets of an `offline_optimum` run, taken from the proposed method's run.
+
+The whole-mission problem (services/planner/offline.py) must arrive when the proposed
+method arrives and deliver as much, so that it bounds the proposed NMPC from below on the
+same terms. With planner.offline_arrival_s = 0 (the default) a run first performs the
+proposed method's run of the same scenario and seed in-process (orchestrator/
+inprocess.py: the same messages as the multi-process run) and writes its time to goal and
+final buffer into the scenario, which the run then records: the targets are part of the
+run's parameters, and a user can also give them by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from services.settings import Scenario
+
+
+def needs_targets(scenario: Scenario) -> bool:
+    return scenario.planner.method == "offline_optimum" and scenario.planner.offline_arrival_s <= 0.0
+
+
+def with_offline_targets(scenario: Scenario) -> Scenario:
+    """``scenario`` itself, or for offline_optimum without targets, with the proposed run's."""
+    if not needs_targets(scenario):
+        return scenario
+    from orchestrator.inprocess import run_inprocess
+    proposed = scenario.replace(planner=dataclasses.replace(scenario.planner, method="proposed"))
+    summary = run_inprocess(proposed).summary
+    if not summary["reached_goal"]:
+        raise ValueError(f"offline_optimum: the proposed method's run did not reach the goal "
+                         f"within max_duration_s = {scenario.max_duration_s} s, so there is no "
+                         "arrival time to match; set planner.offline_arrival_s by hand")
+    return scenario.replace(planner=dataclasses.replace(
+        scenario.planner, offline_arrival_s=summary["duration_s"],
+        offline_final_buffer_Mb=summary["final_buffer_Mb"]))

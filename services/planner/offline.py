@@ -1,0 +1,273 @@
+"""`offline_optimum`: one optimal-control problem over the whole mission, solved once.
+
+A reference policy beyond the paper (issue 14): a lower bound for the proposed NMPC, so
+that its optimality gap can be stated. The planner knows in advance what no online
+method knows: the obstacles' noise-free trajectories c_o(k) = c_o + v_o k dt. It must
+arrive by the same step K as the proposed run and deliver at least as much (its final
+buffer L_K is at most the proposed run's); the orchestrator measures both by running the
+proposed method first (planner.offline_arrival_s = 0; orchestrator/offline_targets.py).
+
+Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
+
+    min   sum_k ( m e^a_k + I e^b_k + 2 mu m g e^r_k ) dt  +  sum_k P_T(R_k, E[gamma](p_k, k)) dt
+    s.t.  z_{k+1} = f(z_k, u_k)                                 (the world's Euler step)
+          e^a_k >= v_k (v_k - v_{k-1}) / dt,  e^a_k >= 0         (epigraph of m max(v a, 0))
+          e^b_k >= omega_k (omega_k - omega_{k-1}) / dt, e^b_k >= 0
+          e^r_k >= +-v_k, e^r_k >= +-b omega_k                  (epigraph of max(|v|, |b omega|))
+          u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max     (u_{-1} = [0, 0, psi])
+          R_k <= R^P_max(E[gamma](p_k, k))                      (hard: R = 0 always meets it)
+          0 <= L_k <= L_max - m_L,   L_K <= L_K^target
+          |p_k - c_o(k)|^2 >= (r_safe + m_c)^2,  p_k in the workspace   (k >= 1)
+          |p_k - goal| >= goal_tolerance (k < K),  |p_K - goal| <= goal_tolerance / 2
+
+The epigraph variables make the motion energy, the paper's Pioneer model with its max()
+terms, exact at the optimum without smoothing it. E[gamma] is the NMPC's own prediction
+model (expected gain, smooth LOS blend with the same blocking margin); P_T and R^P_max
+are the NMPC's expressions (services/planner/nmpc.py).
+
+Solved by Ipopt from the proposed NMPC's own closed loop against the nominal obstacles
+(no noise, no filter), padded or cut to K steps: the problem is nonconvex, so the answer
+is the best plan near the proposed method's, a local optimum. In the run, the plan is
+followed with a trajectory-tracking feedback (zero when the robot is on the plan) so
+that the obstacles' noise and any safety-filter correction do not leave it off its path;
+after step K it heads for the goal at low speed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from services import threads
+from services.planner.nmpc import NmpcPlanner, PlannerOutput
+from services.settings import Scenario
+from services.types import Command, Obstacle, Observation, Pose
+from services.world.core import WorldCore
+
+#: Gains of the tracking feedback (Kanayama et al. 1990): along-track (1/s), cross-track
+#: (1/m^2 per m/s) and heading (1/m per m/s, as omega = ... + v_r (k_y e_y + k_th sin e_th)).
+TRACK_GAIN_X, TRACK_GAIN_Y, TRACK_GAIN_THETA = 1.0, 4.0, 2.0
+#: After the plan ends short of the goal: head for it at this speed.
+FINISH_SPEED_MPS = 0.3
+#: A tiny cost on input changes keeps the problem's degenerate directions (e.g. omega
+#: while v = 0) well-posed; it adds at most ~1e-3 J-equivalent to the objective.
+REGULARISATION = 1e-4
+#: Clearance beyond the NMPC's r_safe + collision_margin_m: an optimum of energy hugs its
+#: constraints, and on the filter's own boundary (r_safe + safety.margin_m) the HOCBF
+#: corrects every step it approaches, which moves the robot off its plan.
+EXTRA_CLEARANCE_M = 0.05
+#: Outside goal_tolerance_m + this before step K, so that a centimetre off the plan does
+#: not end the run a step early.
+ARRIVAL_MARGIN_M = 0.03
+#: Slope of the LOS blend in this problem (the NMPC's planner.los_sharpness_per_m is 20):
+#: solved once, offline, it can afford a blend closer to the world's hard LOS/NLOS.
+LOS_SHARPNESS_PER_M = 60.0
+
+
+def obstacle_trajectories(scenario: Scenario, steps: int) -> list[tuple[Obstacle, ...]]:
+    """The obstacles at steps 0..``steps`` as the world will move them: c_o(k+1) = c_o(k) +
+    v_o dt + w_k with the world's own seeded draws (services/world/core.py). The obstacles'
+    motion does not depend on the robot, so a clairvoyant planner can know it."""
+    world = WorldCore(scenario)
+    state = world.initial_state()
+    out = [state.obstacles]
+    for _ in range(steps):
+        state = world.advance(state, Command(0.0, 0.0, 0.0), 0.0)
+        out.append(state.obstacles)
+    return out
+
+
+def proposed_rollout(scenario: Scenario, obstacles: list) -> tuple[np.ndarray, np.ndarray]:
+    """The proposed NMPC in closed loop against the given obstacle trajectories, without
+    fading or safety filter, for len(obstacles) - 1 steps (states z_0..z_K, inputs
+    u_0..u_{K-1} with R in Mbps; at the goal it stands still)."""
+    steps = len(obstacles) - 1
+    proposed = scenario.replace(planner=dataclasses.replace(scenario.planner, method="proposed"))
+    nmpc = NmpcPlanner(proposed)
+    sc, dt = scenario, scenario.dt_s
+    psi = sc.buffer.psi_Mbps
+    x, y, th = sc.robot.start
+    buffer = sc.buffer.initial_Mb
+    last = Command(0.0, 0.0, psi)
+    gx, gy = sc.robot.goal
+    states, inputs = [[x, y, th, buffer]], []
+    for k in range(steps):
+        if math.hypot(x - gx, y - gy) <= 0.5 * sc.robot.goal_tolerance_m:
+            cmd = Command(0.0, 0.0, 0.0)
+        else:
+            obs = Observation(step=k, t_s=k * dt, pose=Pose(x, y, th), buffer_Mb=buffer,
+                              last_command=last, obstacles=obstacles[k])
+            cmd = nmpc.make_step(obs).command
+        rate = min(cmd.rate_Mbps, (buffer + psi * dt) / dt)
+        x, y, th = (x + cmd.v_mps * math.cos(th) * dt, y + cmd.v_mps * math.sin(th) * dt,
+                    th + cmd.omega_radps * dt)
+        buffer = min(max(buffer + (psi - rate) * dt, 0.0), sc.buffer.max_Mb)
+        last = Command(cmd.v_mps, cmd.omega_radps, rate)
+        states.append([x, y, th, buffer])
+        inputs.append([cmd.v_mps, cmd.omega_radps, rate])
+    return np.array(states), np.array(inputs)
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflinePlan:
+    states: np.ndarray      # z_0..z_K (K+1 x 4), buffer in Mb
+    inputs: np.ndarray      # u_0..u_{K-1} (K x 3), R in Mbps
+    expected_J: float       # the objective: motion + expected communication energy
+    success: bool
+    status: str
+    solve_ms: float
+
+
+def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan:
+    """The whole-mission problem of the module docstring for K = ``steps``."""
+    threads.use_one_thread()
+    sc, pl, rb, ch = scenario, scenario.planner, scenario.robot, scenario.channel
+    dt, K, psi_Gbps = sc.dt_s, steps, sc.buffer.psi_Mbps / 1000.0
+    model = NmpcPlanner(sc.replace(planner=dataclasses.replace(
+        pl, method="proposed", horizon=2, los_sharpness_per_m=LOS_SHARPNESS_PER_M)))
+    obstacles = obstacle_trajectories(sc, K)
+    guess_z, guess_u = proposed_rollout(sc, obstacles)
+
+    opti = ca.Opti()
+    Z = opti.variable(4, K + 1)
+    U = opti.variable(3, K)
+    Ea, Eb, Er = opti.variable(1, K), opti.variable(1, K), opti.variable(1, K)
+    u_prev = ca.DM([0.0, 0.0, psi_Gbps])
+    step = model.input_step
+    m, inertia = rb.mass_kg, rb.inertia_kgm2
+    rolling = 2.0 * rb.friction_mu * rb.mass_kg * rb.gravity_mps2
+    x_min, x_max, y_min, y_max = sc.workspace
+    keep_out = sc.safety.r_safe_m + pl.collision_margin_m + EXTRA_CLEARANCE_M
+    blocking = [o.radius_m + pl.blocking_margin_m for o in sc.obstacles]
+    cap_Mb = max(sc.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
+
+    opti.subject_to(Z[:, 0] == ca.DM([*rb.start, sc.buffer.initial_Mb]))
+    objective = 0
+    for k in range(K):
+        z, u = Z[:, k], U[:, k]
+        before = u_prev if k == 0 else U[:, k - 1]
+        opti.subject_to(Z[:, k + 1] == ca.vertcat(
+            z[0] + u[0] * ca.cos(z[2]) * dt, z[1] + u[0] * ca.sin(z[2]) * dt,
+            z[2] + u[1] * dt, z[3] + (sc.buffer.psi_Mbps - 1000.0 * u[2]) * dt))
+        opti.subject_to(opti.bounded(model.input_lo, u, model.input_hi))
+        opti.subject_to(opti.bounded(-step, u - before, step))
+        opti.subject_to(Ea[k] >= u[0] * (u[0] - before[0]) / dt)
+        opti.subject_to(Eb[k] >= u[1] * (u[1] - before[1]) / dt)
+        opti.subject_to(Ea[k] >= 0)
+        opti.subject_to(Eb[k] >= 0)
+        for bound in (u[0], -u[0], rb.half_axle_m * u[1], -rb.half_axle_m * u[1]):
+            opti.subject_to(Er[k] >= bound)
+        centres = [(o.x_m, o.y_m) for o in obstacles[k]]
+        cnr = model._expected_cnr_dB(z[0], z[1], centres, [(r, 1.0) for r in blocking])
+        opti.subject_to(u[2] <= model._rate_max_power_Gbps(cnr))
+        objective += (m * Ea[k] + inertia * Eb[k] + rolling * Er[k]) * dt
+        objective += model._tx_power_W(u[2], cnr) * dt
+        objective += REGULARISATION * ca.sumsqr(u[:2] - before[:2])
+    for k in range(1, K + 1):
+        z = Z[:, k]
+        opti.subject_to(opti.bounded(0.0, z[3], cap_Mb))
+        opti.subject_to(opti.bounded(x_min, z[0], x_max))
+        opti.subject_to(opti.bounded(y_min, z[1], y_max))
+        for o in obstacles[k]:
+            opti.subject_to((z[0] - o.x_m) ** 2 + (z[1] - o.y_m) ** 2 >= keep_out ** 2)
+    gx, gy = rb.goal
+    # Arrive at step K, not before: the world ends a run at the first state within the
+    # goal tolerance, and an earlier end would deliver less than the target says.
+    for k in range(1, K):
+        opti.subject_to((Z[0, k] - gx) ** 2 + (Z[1, k] - gy) ** 2 >= (rb.goal_tolerance_m + ARRIVAL_MARGIN_M) ** 2)
+    opti.subject_to((Z[0, K] - gx) ** 2 + (Z[1, K] - gy) ** 2 <= (0.5 * rb.goal_tolerance_m) ** 2)
+    opti.subject_to(Z[3, K] <= min(final_buffer_Mb, cap_Mb))
+    opti.minimize(objective)
+
+    gu = guess_u.T.copy()
+    gu[2] /= 1000.0
+    opti.set_initial(Z, guess_z.T)
+    opti.set_initial(U, gu)
+    v, w = guess_u[:, 0], guess_u[:, 1]
+    v_before, w_before = np.concatenate([[0.0], v[:-1]]), np.concatenate([[0.0], w[:-1]])
+    opti.set_initial(Ea, np.maximum(v * (v - v_before) / dt, 0.0) + 1e-3)
+    opti.set_initial(Eb, np.maximum(w * (w - w_before) / dt, 0.0) + 1e-3)
+    opti.set_initial(Er, np.maximum(np.abs(v), np.abs(rb.half_axle_m * w)) + 1e-3)
+    options = {"ipopt.max_iter": 3000, "ipopt.tol": 1e-8, "ipopt.print_level": 0,
+               "ipopt.sb": "yes", "print_time": False, "ipopt.linear_solver": "mumps"}
+    options.update({k: v for k, v in pl.solver_options.items() if k.startswith("ipopt.")})
+    opti.solver("ipopt", options)
+    started = time.perf_counter()
+    try:
+        sol = opti.solve()
+        success, value = True, sol.value
+    except RuntimeError:   # not converged: keep the last iterate, flagged
+        success, value = False, opti.debug.value
+    solve_ms = (time.perf_counter() - started) * 1e3
+    status = str(opti.stats().get("return_status", "unknown"))
+    states = np.array(value(Z)).T
+    inputs = np.array(value(U)).T
+    inputs[:, 2] = np.clip(inputs[:, 2], 0.0, model.rate_max_Gbps) * 1000.0
+    return OfflinePlan(states=states, inputs=inputs, expected_J=float(value(objective)),
+                       success=success, status=status, solve_ms=solve_ms)
+
+
+class OfflineOptimumPlanner:
+    """``make_step(obs) -> PlannerOutput``, like NmpcPlanner, for planner.method =
+    'offline_optimum' (module docstring). The problem is solved at the first step."""
+
+    def __init__(self, scenario: Scenario):
+        pl = scenario.planner
+        if pl.offline_arrival_s <= 0.0:
+            raise ValueError("offline_optimum needs planner.offline_arrival_s > 0 (a run sets "
+                             "it from the proposed method's run; orchestrator/offline_targets.py)")
+        self.scenario = scenario
+        self.steps = int(round(pl.offline_arrival_s / scenario.dt_s))
+        self.plan: OfflinePlan | None = None
+        self._model = NmpcPlanner(scenario.replace(
+            planner=dataclasses.replace(pl, method="proposed", horizon=2)))
+
+    def make_step(self, obs: Observation) -> PlannerOutput:
+        started = time.perf_counter()
+        solve_ms, iterations = 0.0, 0
+        if self.plan is None:
+            self.plan = solve(self.scenario, self.steps, self.scenario.planner.offline_final_buffer_Mb)
+            solve_ms = self.plan.solve_ms
+        sc, N, dt = self.scenario, self.scenario.planner.horizon, self.scenario.dt_s
+        k = obs.step
+        command = self._track(obs, k)
+        # The plan from here on, N stages (the last state held past the plan's end).
+        idx = np.minimum(np.arange(k, k + N + 1), self.steps)
+        uidx = np.minimum(np.arange(k, k + N), self.steps - 1)
+        planned = self.plan.states[idx]
+        inputs = self.plan.inputs[uidx]
+        status = "offline_optimum" if self.plan.success else f"offline_optimum:{self.plan.status}"
+        return PlannerOutput(
+            command=command,
+            plan_xy=tuple((float(x), float(y)) for x, y in planned[:, :2]),
+            plan_buffer_Mb=tuple(float(b) for b in planned[:, 3]),
+            plan_rate_Mbps=tuple(float(r) for r in inputs[:, 2]),
+            plan_v_mps=tuple(float(v) for v in inputs[:, 0]),
+            plan_omega_radps=tuple(float(w) for w in inputs[:, 1]),
+            solve_ms=solve_ms if solve_ms else (time.perf_counter() - started) * 1e3,
+            iterations=iterations, status=status[:200], success=self.plan.success)
+
+    def _track(self, obs: Observation, k: int) -> Command:
+        """The planned input at step k, corrected toward the planned state (zero correction
+        on the plan), within the limits; past the plan's end, toward the goal."""
+        sc, rb = self.scenario, self.scenario.robot
+        p = obs.pose
+        if k < self.steps:
+            xr, yr, thr, _ = self.plan.states[k]
+            vr, wr, rate = self.plan.inputs[k]
+        else:
+            gx, gy = sc.robot.goal
+            xr, yr = gx, gy
+            thr = math.atan2(gy - p.y_m, gx - p.x_m)
+            vr, wr, rate = FINISH_SPEED_MPS, 0.0, 0.0
+        dx, dy = xr - p.x_m, yr - p.y_m
+        c, s = math.cos(p.theta_rad), math.sin(p.theta_rad)
+        ex, ey = c * dx + s * dy, -s * dx + c * dy
+        eth = math.atan2(math.sin(thr - p.theta_rad), math.cos(thr - p.theta_rad))
+        v = vr * math.cos(eth) + TRACK_GAIN_X * ex
+        w = wr + vr * (TRACK_GAIN_Y * ey + TRACK_GAIN_THETA * math.sin(eth))
+        return self._model._clipped_command(np.array([v, w, rate / 1000.0]), obs)

@@ -1,0 +1,92 @@
+"""offline_optimum: a whole-mission bound that arrives with the proposed run, delivers as
+much, and never spends more; and the motion-quality figures of the summary."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from orchestrator import metrics
+from orchestrator.inprocess import run_inprocess
+from orchestrator.offline_targets import with_offline_targets
+from services.planner.nmpc import NmpcPlanner
+from services.planner.offline import OfflineOptimumPlanner, obstacle_trajectories
+from services.types import Command, Observation, Pose
+from tests.helpers import scenario
+
+#: A short Scenario 1: base station in the corner, a 5 m crossing, two people whose
+#: shadows cross the path (one walking into it).
+SHORT = dict(start=(0.5, 5.0, 0.0), goal=(5.5, 5.0), max_duration_s=20.0,
+             base_station={"position": [0.0, 0.0]},
+             obstacles=[{"position": [2.0, 2.0], "velocity": [0.0, 0.25], "noise_std_m": 0.01},
+                        {"position": [4.0, 6.5], "velocity": [0.0, -0.25], "noise_std_m": 0.01}])
+
+
+def _run(method: str, seed: int, **planner):
+    sc = scenario(**SHORT, seed=seed, planner={"method": method, "horizon": 20, **planner})
+    return run_inprocess(sc)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_offline_optimum_arrives_with_the_proposed_run_delivers_as_much_and_spends_less(seed):
+    proposed, offline = _run("proposed", seed), _run("offline_optimum", seed)
+    p, o = proposed.summary, offline.summary
+    assert p["reached_goal"] and o["reached_goal"]
+    # The targets came from the proposed run and are recorded with the run.
+    assert offline.scenario.planner.offline_arrival_s == pytest.approx(p["duration_s"])
+    assert offline.scenario.planner.offline_final_buffer_Mb == pytest.approx(p["final_buffer_Mb"])
+    assert o["steps"] == p["steps"]
+    assert o["sent_Mb"] >= p["sent_Mb"] - 1e-6 and o["lost_Mb"] == 0.0
+    assert o["collisions"] == 0
+    assert o["total_energy_J"] <= p["total_energy_J"]
+
+
+def test_targets_given_by_hand_are_kept_and_no_proposed_run_is_needed():
+    sc = scenario(**SHORT, seed=1, planner={"method": "offline_optimum", "horizon": 20,
+                                           "offline_arrival_s": 9.0})
+    assert with_offline_targets(sc) is sc
+    run = run_inprocess(sc)
+    assert run.summary["steps"] == 90 and run.summary["reached_goal"]
+    # Slower than the proposed run: the bound at another arrival time is another number.
+    assert run.summary["total_energy_J"] != _run("proposed", 1).summary["total_energy_J"]
+
+
+def test_without_targets_the_planner_refuses_to_start():
+    sc = scenario(**SHORT, planner={"method": "offline_optimum"})
+    with pytest.raises(ValueError, match="offline_arrival_s"):
+        OfflineOptimumPlanner(sc)
+
+
+def test_it_knows_the_obstacles_as_the_world_moves_them():
+    sc = scenario(**SHORT, seed=3)
+    known = obstacle_trajectories(sc, 50)
+    run = run_inprocess(dataclasses.replace(sc, max_duration_s=5.0))
+    seen = [m["obstacles"] for t, m in run.messages if t == "world/state"]
+    for k, obstacles in enumerate(seen):
+        assert [(o["x_m"], o["y_m"]) for o in obstacles] == \
+            [(o.x_m, o.y_m) for o in known[k]]
+
+
+def test_motion_quality_counts_reverse_driving_and_slow_time_away_from_the_ends():
+    sc = scenario(start=(0.0, 0.0, 0.0), goal=(10.0, 0.0))
+    xs = [0.2, 3.0, 3.0, 3.0, 3.0, 9.8]   # near start, mid-course x4, near goal
+    vs = [0.05, -0.4, 0.05, 0.0, 0.5, 0.0]
+    states = [{"robot": {"x_m": x, "y_m": 0.0}} for x in xs]
+    cmds = [{"v_mps": v} for v in vs]
+    reverse_m, slow_s = metrics.motion_quality(sc, states, cmds)
+    assert reverse_m == pytest.approx(0.04)
+    assert slow_s == pytest.approx(0.2)   # the two slow steps mid-course, not the ends
+
+
+def test_progress_indexed_reference_starts_at_the_robots_projection_on_the_path():
+    sc = scenario(planner={"horizon": 5, "reference_indexing": "progress"})
+    planner = NmpcPlanner(sc)
+    obs = Observation(40, 4.0, Pose(2.5, 6.0, 0.0), 400.0, Command(0.0, 0.0, 500.0), ())
+    ref = planner.reference_positions(obs)
+    # Projection of (2.5, 6) on y = 5 is x = 2.5, then 0.08 m per step at 0.8 m/s.
+    assert ref[:, 0] == pytest.approx(2.5 + 0.08 * np.arange(6))
+    assert ref[:, 1] == pytest.approx(5.0)
+    clock = NmpcPlanner(scenario(planner={"horizon": 5})).reference_positions(obs)
+    assert clock[0, 0] == pytest.approx(0.5 + 0.8 * 4.0)   # the clock ran on
