@@ -288,15 +288,18 @@ def cmd_scenario_random(args) -> int:
 def cmd_sweep(args) -> int:
     import itertools
 
-    from experiments import sweep
+    from experiments import reductions, sweep
     from orchestrator.scenario import load_scenario
     try:
         grid = [sweep.parse_grid(g) for g in args.grid]
         overrides = _overrides(args)
         # Validate every grid point before anything runs (exit 2, nothing written).
+        points: dict = {}
         for combo in itertools.product(*(values for _, values in grid)):
-            scenario, _ = load_scenario(args.scenario, [*overrides, *zip([k for k, _ in grid], combo)])
+            point = dict(zip([k for k, _ in grid], combo))
+            scenario, _ = load_scenario(args.scenario, [*overrides, *point.items()])
             _safe_start(scenario, args)
+            points[reductions.point_key(point)] = scenario
         out = check_output_dir(Path(args.out) if args.out else Path("runs") / f"sweep-{scenario.name}")
     except ValueError as exc:  # ScenarioError and OutputError are ValueErrors
         print(f"cosim sweep: {exc}", file=sys.stderr)
@@ -309,6 +312,11 @@ def cmd_sweep(args) -> int:
     path = sweep.write_csv(out / "sweep.csv", [k for k, _ in grid], results)
     reused = sum(1 for r in results if r.get("reused"))
     failed = [r for r in results if r.get("status") != "ok"]
+    paired = reductions.paired(results, points)
+    if paired:   # the proposed method and a baseline in the sweep: its reductions per point
+        red_path = reductions.write_csv(out / "sweep_reductions.csv", paired)
+        print(reductions.format_rows(paired))
+        print(f"wrote {red_path} (paired total-energy reductions of the proposed method)")
     print(f"{len(results)} runs ({reused} reused from an earlier sweep, {len(failed)} failed); "
           f"wrote {path}")
     for r in failed[:5]:

@@ -58,6 +58,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from experiments import reductions  # noqa: E402
 from orchestrator import metrics  # noqa: E402
 from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
 from services import protocol as p  # noqa: E402
@@ -664,7 +665,12 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
     read is skipped with a warning. Returns the written PNG paths.
     """
     directory = Path(directory)
+    out = Path(out) if out is not None else directory / "figures"
+    sweeps = sorted(directory.rglob("sweep_reductions.csv"))
     traces = find_traces(directory)
+    if not traces and sweeps:   # a sweep's summary alone: its reduction figures
+        out.mkdir(parents=True, exist_ok=True)
+        return [figure_reductions(path, out) for path in sweeps]
     if not traces:
         raise FileNotFoundError(f"no trace.mcap below {directory}")
     runs = []
@@ -675,7 +681,6 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
             warnings.warn(f"skipping {trace}: {exc.__class__.__name__}: {exc}", stacklevel=2)
     if not runs:
         raise ValueError(f"no readable trace below {directory}")
-    out = Path(out) if out is not None else directory / "figures"
     energy_time = []
     for name in sorted({r.scenario.name for r in runs}):
         same = [r for r in runs if r.scenario.name == name]
@@ -689,6 +694,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
         groups = [g for g in groups if g.seed == lowest[g.name]]
     out.mkdir(parents=True, exist_ok=True)
     written = [figure_energy_time(name, same, out) for name, same in energy_time]
+    written += [figure_reductions(path, out) for path in sweeps]
     for g in groups:
         written.append(figure_snapshots(g, out, times_s))
         written.append(figure_timeseries(g, out))
@@ -726,6 +732,81 @@ def figure_energy_time(name: str, runs: Sequence[RunTrace], out: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
+
+
+def figure_reductions(path: Path, out: Path) -> Path:
+    """Fig. 6 of a sweep (``sweep_reductions.csv``): see draw_reductions."""
+    rows = reductions.read_csv(path)
+    if not rows:
+        raise ValueError(f"{path}: no rows")
+    names = sorted({r["scenario"] for r in rows})
+    fig, ax = plt.subplots(figsize=(8.5, 6.0), layout="constrained")
+    draw_reductions(ax, rows)
+    target = out / f"fig6_reduction_vs_distance_{_slug('_'.join(names))}.png"
+    fig.savefig(target, dpi=DPI)
+    plt.close(fig)
+    return target
+
+
+def draw_reductions(ax, rows: Sequence[dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The proposed method's paired total-energy reduction (mean, 95 % CI) against the
+    distance from the base station to the path's midpoint, one line per baseline and
+    setting of the sweep's other keys; the paper's reductions (Tables I, II) as stars at the
+    distance of the scenario's own geometry (scenarios/NAME.toml) when there is one.
+    Returns the plotted means by legend label (the stars' as well)."""
+    names = sorted({r["scenario"] for r in rows})
+    moving = {k for r in rows for k in r["point"]
+              if len({json.dumps(q["point"].get(k)) for q in rows}) > 1}
+    # The keys that do not move the base station label the lines.
+    other = sorted(k for k in moving if not k.startswith("base_station"))
+    series: dict[tuple, list[dict]] = {}
+    for r in rows:
+        label = tuple((k, r["point"].get(k)) for k in other)
+        series.setdefault((r["scenario"], r["baseline"], label), []).append(r)
+    plotted: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for i, ((name, baseline, label), points) in enumerate(sorted(series.items(), key=str)):
+        points.sort(key=lambda r: r["bs_path_distance_m"])
+        x = np.array([r["bs_path_distance_m"] for r in points])
+        y = np.array([r["mean"] for r in points])
+        lo = np.array([r["ci_low"] for r in points])
+        hi = np.array([r["ci_high"] for r in points])
+        err = np.vstack([np.nan_to_num(y - lo), np.nan_to_num(hi - y)])
+        text = ", ".join(f"{k.split('.')[-1]} = {_fmt_number(v) if isinstance(v, float) else v}"
+                         for k, v in label)
+        legend = (f"{name} vs {METHOD_NAMES.get(baseline, baseline)}"
+                  + (f" ({text})" if text else "") + f", n = {points[0]['n']}")
+        dodge = 0.04 * (i - (len(series) - 1) / 2.0)   # overlapping bars side by side
+        ax.errorbar(x + dodge, y, yerr=err, marker="o", capsize=3,
+                    color=METHOD_COLOURS.get(baseline, "#ffffff"),
+                    linestyle=LINESTYLES[i % len(LINESTYLES)], label=legend)
+        plotted[legend] = (x, y)
+    for name in names:
+        paper = reductions.PAPER_REDUCTIONS_PERCENT.get(name)
+        own = _paper_scenario_dict(name)
+        if not paper or own is None:
+            continue
+        d = reductions.bs_path_distance_m(Scenario.from_dict(own))
+        for baseline, value in paper.items():
+            legend = f"paper, {name}: {value} % vs {METHOD_NAMES.get(baseline, baseline)}"
+            ax.scatter([d], [value], marker="*", s=260, color=METHOD_COLOURS.get(baseline, "#ffffff"),
+                       edgecolors="black", linewidths=1.0, zorder=4, label=legend)
+            plotted[legend] = (np.array([d]), np.array([value]))
+    ax.axhline(0.0, color="#888888", linewidth=0.8)
+    ax.set_xlabel("distance from the base station to the path's midpoint (m)")
+    ax.set_ylabel("total-energy reduction of the proposed method (%, paired by seed, 95% CI)")
+    ax.set_title(f"{', '.join(names)}: where the paper's reductions come from")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+    return plotted
+
+
+def _paper_scenario_dict(name: str) -> dict | None:
+    """The repository's own scenario file of that name (the paper's geometry), if any."""
+    path = Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml"
+    if not path.exists():
+        return None
+    from orchestrator.scenario import load_dict
+    return load_dict(path)
 
 
 def main(argv: list[str] | None = None) -> int:

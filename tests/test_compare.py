@@ -182,3 +182,60 @@ def test_sweep_on_a_local_dask_cluster(short_scenario_file, tmp_path, resource_t
         results = execute(specs, cluster=cluster.scheduler_address)
     assert [r["status"] for r in results] == ["ok", "ok"]
     assert [r["psi_Mbps"] for r in results] == [100, 900]
+
+
+def test_sweep_reductions_are_paired_by_seed_within_each_grid_point():
+    from experiments import reductions
+    from tests.helpers import scenario
+    near = scenario(base_station={"position": [0.0, 0.0]})
+    far = scenario(base_station={"position": [-5.0, -5.0]})
+    points = {reductions.point_key({"base_station.position": [0.0, 0.0]}): near,
+              reductions.point_key({"base_station.position": [-5.0, -5.0]}): far}
+    energy = {("near", "proposed"): [100.0, 90.0], ("near", "motion_baseline"): [200.0, 100.0],
+              ("far", "proposed"): [100.0, 100.0], ("far", "motion_baseline"): [125.0, 400.0]}
+    results = []
+    for where, bs in (("near", [0.0, 0.0]), ("far", [-5.0, -5.0])):
+        for method in ("proposed", "motion_baseline"):
+            for seed, e in zip((1, 2), energy[(where, method)]):
+                results.append({"status": "ok", "method": method, "seed": seed,
+                                "total_energy_J": e, "grid": {"base_station.position": bs}})
+    results.append({"status": "failed", "method": "proposed", "seed": 3,
+                    "grid": {"base_station.position": [0.0, 0.0]}})
+    rows = {r["point"]: r for r in reductions.paired(results, points)}
+    near_row = rows[reductions.point_key({"base_station.position": [0.0, 0.0]})]
+    far_row = rows[reductions.point_key({"base_station.position": [-5.0, -5.0]})]
+    assert near_row["mean"] == pytest.approx((50.0 + 10.0) / 2) and near_row["n"] == 2
+    assert far_row["mean"] == pytest.approx((20.0 + 75.0) / 2)
+    assert near_row["bs_path_distance_m"] == pytest.approx(math.hypot(5.0, 5.0))
+    assert far_row["bs_path_distance_m"] == pytest.approx(math.hypot(10.0, 10.0))
+    assert near_row["scenario"] == "test" and near_row["proposed_worse_in"] == 0
+
+
+def test_reduction_figure_plots_the_csv_means_and_the_papers_numbers(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from experiments import plots, reductions
+    rows = []
+    for bs, d, k, mean in (([0.0, 0.0], 7.07, 7, 40.0), ([-2.5, -2.5], 10.6, 7, 55.0),
+                           ([0.0, 0.0], 7.07, 20, 30.0), ([-2.5, -2.5], 10.6, 20, 45.0)):
+        rows.append({"scenario": "scenario1", "baseline": "motion_baseline",
+                     "point": {"base_station.position": bs, "channel.nlos_K_dB": k},
+                     "bs_path_distance_m": d, "n": 5, "mean": mean, "ci_low": mean - 5,
+                     "ci_high": mean + 5, "median": mean, "proposed_worse_in": 0})
+    path = reductions.write_csv(tmp_path / "sweep_reductions.csv",
+                                [{**r, "point": reductions.point_key(r["point"])} for r in rows])
+    fig, ax = plt.subplots()
+    plotted = plots.draw_reductions(ax, reductions.read_csv(path))
+    k7 = plotted["scenario1 vs motion baseline (nlos_K_dB = 7), n = 5"]
+    assert list(k7[0]) == [7.07, 10.6] and list(k7[1]) == [40.0, 55.0]
+    k20 = plotted["scenario1 vs motion baseline (nlos_K_dB = 20), n = 5"]
+    assert list(k20[1]) == [30.0, 45.0]
+    # The paper's two Scenario 1 numbers, at the distance of scenarios/scenario1.toml.
+    star = plotted["paper, scenario1: 37.3 % vs motion baseline"]
+    assert star[1][0] == 37.3 and star[0][0] == pytest.approx(math.hypot(5.0, 5.0))
+    assert "paper, scenario1: 13.2 % vs communication baseline" in plotted
+    assert "distance from the base station" in ax.get_xlabel()
+    assert "reduction" in ax.get_ylabel()
+    plt.close(fig)
+    assert plots.plot_directory(tmp_path, out=tmp_path / "f")[0].name == \
+        "fig6_reduction_vs_distance_scenario1.png"
