@@ -125,7 +125,7 @@ class OfflinePlan:
 def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan:
     """The whole-mission problem of the module docstring for K = ``steps``."""
     threads.use_one_thread()
-    sc, pl, rb, ch = scenario, scenario.planner, scenario.robot, scenario.channel
+    sc, pl, rb = scenario, scenario.planner, scenario.robot
     dt, K, psi_Gbps = sc.dt_s, steps, sc.buffer.psi_Mbps / 1000.0
     model = NmpcPlanner(sc.replace(planner=dataclasses.replace(
         pl, method="proposed", horizon=2, los_sharpness_per_m=LOS_SHARPNESS_PER_M)))
@@ -232,7 +232,7 @@ class OfflineOptimumPlanner:
         if self.plan is None:
             self.plan = solve(self.scenario, self.steps, self.scenario.planner.offline_final_buffer_Mb)
             solve_ms = self.plan.solve_ms
-        sc, N, dt = self.scenario, self.scenario.planner.horizon, self.scenario.dt_s
+        N = self.scenario.planner.horizon
         k = obs.step
         command = self._track(obs, k)
         # The plan from here on, N stages (the last state held past the plan's end).
@@ -254,7 +254,7 @@ class OfflineOptimumPlanner:
     def _track(self, obs: Observation, k: int) -> Command:
         """The planned input at step k, corrected toward the planned state (zero correction
         on the plan), within the limits; past the plan's end, toward the goal."""
-        sc, rb = self.scenario, self.scenario.robot
+        sc = self.scenario
         p = obs.pose
         if k < self.steps:
             xr, yr, thr, _ = self.plan.states[k]
