@@ -1,0 +1,87 @@
+"""The paper's behaviours (Sec. V-B/C), checked on the messages of runs over seeds 1-20.
+
+Each run is the in-process lockstep cycle, whose messages are the ones `cosim run` records
+(tests/test_lockstep.py checks they are identical); experiments/behaviours.py reads them
+as it would read a trace. The criteria are the paper's words; where a run misses one, the
+test says what was measured instead (docs/results.md, "The paper's behaviours").
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from experiments.behaviours import analyse
+from orchestrator.inprocess import run_inprocess
+from orchestrator.scenario import load_scenario
+from tests.helpers import SCENARIOS
+
+SEEDS = range(1, 21)
+
+
+def _one(job):
+    name, method, seed, extra = job
+    sc, _ = load_scenario(SCENARIOS / f"{name}.toml",
+                          [("seed", seed), ("planner.method", method), *extra])
+    run = run_inprocess(sc)
+    return job, analyse(sc, run.messages), run.summary
+
+
+def _runs(jobs):
+    with ProcessPoolExecutor(2) as pool:
+        return {job: (behaviour, summary) for job, behaviour, summary in pool.map(_one, jobs)}
+
+
+@pytest.fixture(scope="module")
+def scenario1():
+    methods = ("proposed", "motion_baseline", "comm_baseline")
+    return _runs([("scenario1", m, s, ()) for m in methods for s in SEEDS])
+
+
+def _by(runs, method):
+    return [(job[2], b, s) for job, (b, s) in sorted(runs.items()) if job[1] == method]
+
+
+def test_s1_the_motion_baseline_sends_above_1_W_in_three_nlos_regions(scenario1):
+    for seed, b, s in _by(scenario1, "motion_baseline"):
+        assert s["reached_goal"], seed
+        assert len(b.regions) >= 3, (seed, b.regions)
+        assert all(r.tx_steps == r.steps and r.max_tx_power_W > 1.0 for r in b.regions), \
+            (seed, b.regions)
+
+
+def test_s1_the_proposed_method_drains_ahead_and_barely_sends_in_nlos(scenario1):
+    regions = []
+    for seed, b, s in _by(scenario1, "proposed"):
+        assert s["reached_goal"] and s["lost_Mb"] == 0.0, seed
+        assert len(b.regions) >= 3, (seed, b.regions)
+        for r in b.regions:
+            # Ahead of each region the buffer leaves room to cross it without sending.
+            assert r.buffer_at_entry_Mb + 500.0 * r.steps * 0.1 <= 700.0, (seed, r)
+        regions += b.regions
+    # The paper: no transmission in NLOS. Measured: at most one step in 58 of 60 regions,
+    # two steps in the other two (a shadow displaced by the people's random walk).
+    assert max(r.tx_steps for r in regions) <= 2
+    assert sum(r.tx_steps <= 1 for r in regions) >= 0.95 * len(regions)
+
+
+def test_s1_the_communication_baseline_detours_around_the_shadows(scenario1):
+    motion = {seed: b for seed, b, _ in _by(scenario1, "motion_baseline")}
+    for seed, b, s in _by(scenario1, "comm_baseline"):
+        assert s["reached_goal"], seed
+        # It never sends in NLOS (the paper: it avoids the second and third regions; here it
+        # avoids the first as well), by leaving the path sideways.
+        assert b.nlos_tx_steps == 0 and s["power_violations"] == 0, (seed, b.regions)
+        assert len(motion[seed].regions) >= 3
+        assert b.max_lateral_offset_m >= 1.0, seed
+        # Not hovering: under 3 s below 0.1 m/s away from start and goal (issue 14). It
+        # does reverse, ~3 m per run (docs/results.md, "The communication baseline").
+        assert s["slow_away_s"] <= 3.0, seed
+
+
+def test_s1_proposed_and_motion_baseline_neither_reverse_nor_hover(scenario1):
+    for method in ("proposed", "motion_baseline"):
+        for seed, _b, s in _by(scenario1, method):
+            assert s["reverse_m"] <= 0.3 and s["slow_away_s"] <= 3.0, (method, seed, s["reverse_m"],
+                                                                       s["slow_away_s"])
