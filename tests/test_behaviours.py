@@ -85,3 +85,27 @@ def test_s1_proposed_and_motion_baseline_neither_reverse_nor_hover(scenario1):
         for seed, _b, s in _by(scenario1, method):
             assert s["reverse_m"] <= 0.3 and s["slow_away_s"] <= 3.0, (method, seed, s["reverse_m"],
                                                                        s["slow_away_s"])
+
+
+@pytest.fixture(scope="module")
+def scenario2():
+    jobs = [("scenario2", "motion_baseline", s, ()) for s in SEEDS]
+    jobs += [("scenario2", "proposed", s, (("buffer.psi_Mbps", 100.0),)) for s in SEEDS]
+    return _runs(jobs)
+
+
+def test_s2_the_motion_baseline_passes_several_nlos_regions_above_1_W(scenario2):
+    for seed, b, s in _by(scenario2, "motion_baseline"):
+        assert len(b.regions) >= 2 and b.nlos_tx_steps >= 10, (seed, b.regions)
+        assert max(r.max_tx_power_W for r in b.regions) > 1.0, seed
+
+
+def test_s2_at_psi_100_the_proposed_method_avoids_no_region_and_never_overflows(scenario2):
+    motion = {seed: b for seed, b, _ in _by(scenario2, "motion_baseline")}
+    for seed, b, s in _by(scenario2, "proposed"):
+        assert s["reached_goal"] and s["lost_Mb"] == 0.0 and b.overflow_Mb == 0.0, seed
+        # It stays on the path (within 0.5 m) and crosses the shadows the motion baseline
+        # crosses, without sending in them.
+        assert b.max_lateral_offset_m <= 0.5, (seed, b.max_lateral_offset_m)
+        assert len(b.regions) >= len(motion[seed].regions), (seed, b.regions)
+        assert b.nlos_tx_steps == 0, (seed, b.regions)
