@@ -213,7 +213,7 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
 
 class OfflineOptimumPlanner:
     """``make_step(obs) -> PlannerOutput``, like NmpcPlanner, for planner.method =
-    'offline_optimum' (module docstring). The problem is solved at the first step."""
+    'offline_optimum' (module docstring). The problem is solved when the planner starts."""
 
     def __init__(self, scenario: Scenario):
         pl = scenario.planner
@@ -222,16 +222,19 @@ class OfflineOptimumPlanner:
                              "it from the proposed method's run; orchestrator/offline_targets.py)")
         self.scenario = scenario
         self.steps = int(round(pl.offline_arrival_s / scenario.dt_s))
-        self.plan: OfflinePlan | None = None
         self._model = NmpcPlanner(scenario.replace(
             planner=dataclasses.replace(pl, method="proposed", horizon=2)))
+        # Solved before the run, like best_fixed_rate's search: seconds of planning that no
+        # step's deadline (orchestrator.step_timeout_s) should have to wait for.
+        self.plan = solve(scenario, self.steps, pl.offline_final_buffer_Mb)
+        self._reported_solve = False
 
     def make_step(self, obs: Observation) -> PlannerOutput:
         started = time.perf_counter()
-        solve_ms, iterations = 0.0, 0
-        if self.plan is None:
-            self.plan = solve(self.scenario, self.steps, self.scenario.planner.offline_final_buffer_Mb)
-            solve_ms = self.plan.solve_ms
+        iterations = 0
+        # The first step's solve time is the whole problem's (planner/stats says so once).
+        solve_ms = 0.0 if self._reported_solve else self.plan.solve_ms
+        self._reported_solve = True
         N = self.scenario.planner.horizon
         k = obs.step
         command = self._track(obs, k)
