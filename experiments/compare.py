@@ -160,4 +160,30 @@ def write_outputs(out: Path, results: Sequence[dict], agg: dict, meta: dict) -> 
                 row[f"solve_ms_{q}"] = _field(r, f"solve_ms.{q}")
             writer.writerow(row)
     json_path.write_text(json.dumps({**meta, **agg, "runs": list(results)}, indent=2, default=str) + "\n")
+    (out / "compare.md").write_text(format_markdown(agg, [m for m in METHODS if m in agg["table"]]))
     return csv_path, json_path
+
+
+def format_markdown(agg: dict, methods: Sequence[str]) -> str:
+    """The table of format_table as Markdown (compare.md), ready for a report: one row per
+    metric, one column per method, then the paired reductions."""
+    def cell(e: dict, digits: int) -> str:
+        text = _fmt(e, digits)
+        return text.replace("±", "\u00b1")
+    head = "| metric (mean \u00b1 95% CI, median) | " + " | ".join(methods) + " |"
+    lines = [head, "|---" * (len(methods) + 1) + "|"]
+    for name, label, unit, policy in TABLE_ROWS:
+        digits = 0 if unit in ("", "Mb") else (2 if unit == "ms" else 1)
+        lines.append(f"| {label}" + (f" [{unit}]" if unit else "") + " | "
+                     + " | ".join(cell(agg["table"][m][f"{name}@{policy}"], digits) for m in methods)
+                     + " |")
+    lines.append("| reached goal (runs) | " + " | ".join(
+        f"{agg['table'][m]['reached_goal']}/{agg['table'][m]['runs']}" for m in methods) + " |")
+    lines.append("")
+    for baseline, red in agg["reductions"].items():
+        if red["n"]:
+            ci = "" if math.isnan(red["ci_low"]) else f" [{red['ci_low']:.1f}, {red['ci_high']:.1f}]"
+            lines.append(f"- total-energy reduction vs {baseline}: {red['mean']:.1f} %{ci}, median "
+                         f"{red['median']:.1f} %, proposed worse in {len(red['proposed_worse_in'])} "
+                         f"of {red['n']} paired seeds")
+    return "\n".join(lines) + "\n"

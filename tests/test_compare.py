@@ -67,6 +67,12 @@ def test_aggregate_pairs_by_seed_and_flags_worse_runs():
     assert len(agg["failed"]) == 1
     text = compare.format_table(agg, "t")
     assert "proposed worse in 1 run(s)" in text and "FAILED runs: 1" in text
+    md = compare.format_markdown(agg, ["proposed", "motion_baseline", "comm_baseline"]).splitlines()
+    assert md[0] == "| metric (mean \u00b1 95% CI, median) | proposed | motion_baseline | comm_baseline |"
+    total = next(line for line in md if line.startswith("| total energy [J]"))
+    assert total.split(" | ")[1].startswith("103.3 \u00b1")   # (100 + 120 + 90) / 3
+    assert "- total-energy reduction vs comm_baseline: " in "\n".join(md)
+    assert "proposed worse in 1 of 3 paired seeds" in "\n".join(md)
 
 
 def test_seed_and_grid_parsing():
