@@ -85,3 +85,12 @@ def test_documents_the_code_cites_exist(doc):
     assert (REPO / doc).is_file()
     cited = [p for p in tracked_text_files() if p.suffix == ".py" and doc in p.read_text()]
     assert cited or doc != "docs/model.md"
+
+
+def test_the_measured_channel_scenario_has_scenario1s_robot_and_people():
+    """scenario1_pedestrian.toml says it is Scenario 1 with a measured channel."""
+    from orchestrator.scenario import load_dict
+    ours, pedestrian = (load_dict(REPO / "scenarios" / f"{n}.toml")
+                        for n in ("scenario1", "scenario1_pedestrian"))
+    for section in ("robot", "buffer", "base_station", "obstacles", "planner", "safety"):
+        assert pedestrian[section] == ours[section], section
