@@ -379,14 +379,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="also print the summary as JSON")
     run.set_defaults(func=cmd_run)
 
-    cmp = sub.add_parser("compare", help="the three methods on the same seeds: tables like the paper's",
+    cmp = sub.add_parser("compare", help="every method on the same seeds: tables like the paper's",
                          description="Run proposed, the paper's baselines (motion_baseline, comm_baseline) and "
-                                     "the best_fixed_rate reference on the same seeds "
+                                     "the references beyond it (rate_only, best_fixed_rate, "
+                                     "offline_optimum) on the same seeds "
                                      "under both power conventions (report: energies; clip: lost data) "
                                      "and print mean, 95% CI and median per method, and the paired "
                                      "total-energy reduction of the proposed method. Writes "
-                                     "DIR/compare.csv, DIR/compare.json and DIR/runs/*. Finished runs "
-                                     "(same scenario, overrides, seed and code) are reused.")
+                                     "DIR/compare.csv, DIR/compare.json, DIR/compare.md and DIR/runs/*. "
+                                     "Finished runs (same scenario, overrides, seed and code) are "
+                                     "reused. On 2 cores 20 seeds of a paper scenario (240 runs) take about 12 min.")
     _scenario_args(cmp, single_run=False)
     cmp.add_argument("--seeds", type=_seeds, default=None,
                      help="e.g. 1-20 (default for a scenario file), 1,4,9; with --random-scenarios "
