@@ -12,6 +12,11 @@ and is reported on its own; the statistics are over the warm-started steps 1..K.
 iteration counts, the solver failures (fallback commands) and the run's outcome are
 printed next to the times: a fast planner that fails or wanders is not a fast planner.
 
+For the references beyond the paper, "step0" is their planning before the run:
+best_fixed_rate's grid search and offline_optimum's whole-mission solve (its targets, from
+an in-process proposed run, are outside the planner and in wall_s only); their later steps
+are a pure-pursuit rollout and a table lookup. rate_only's time is its two NMPC solves.
+
 The VM's latency spikes make maxima irreproducible; compare medians and p90.
 """
 

@@ -221,6 +221,7 @@ class FixedRatePlanner:
                          "candidates": candidates, "admissible": admissible,
                          "search_ms": (time.perf_counter() - started) * 1e3}
         self._ctrl = _Controller(scenario)
+        self._reported_search = False
 
     def make_step(self, obs: Observation) -> PlannerOutput:
         started = time.perf_counter()
@@ -238,10 +239,14 @@ class FixedRatePlanner:
             xs.append(float(x[0]))
             ys.append(float(y[0]))
         status = ("best_fixed_rate" if self.found else "best_fixed_rate:none_admissible:straight")
+        first, self._reported_search = not self._reported_search, True
         return PlannerOutput(
             command=Command(vs[0], ws[0], psi),
             plan_xy=tuple(zip(xs, ys)),
             plan_buffer_Mb=tuple([float(obs.buffer_Mb)] * (N + 1)),
             plan_rate_Mbps=tuple([psi] * N), plan_v_mps=tuple(vs), plan_omega_radps=tuple(ws),
-            solve_ms=(time.perf_counter() - started) * 1e3, iterations=0, status=status,
+            # The first step's time includes the search before the run (said once).
+            solve_ms=(time.perf_counter() - started) * 1e3
+            + (self.expected["search_ms"] if first else 0.0),
+            iterations=0, status=status,
             success=True)
