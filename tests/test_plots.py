@@ -226,3 +226,8 @@ def test_lowest_seed_by_default(traces, tmp_path, no_leftover_processes):
 def test_no_trace_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no trace.mcap"):
         plots.plot_directory(tmp_path)
+
+
+def test_every_method_has_a_name_and_a_colour_of_its_own():
+    assert set(plots.METHOD_NAMES) == set(plots.METHODS) == set(plots.METHOD_COLOURS)
+    assert len(set(plots.METHOD_COLOURS.values())) == len(plots.METHODS)
