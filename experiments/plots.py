@@ -267,7 +267,9 @@ def label_runs(runs: list[RunTrace]) -> None:
                              r.psi_Mbps, str(r.directory)))
     flat = [_flatten(r.resolved) for r in runs]
     keys = sorted(set().union(*flat))
-    ignore = {"name", "seed", "planner.method", "buffer.psi_Mbps"}
+    # offline_optimum's targets follow from the proposed run: not a setting of their own.
+    ignore = {"name", "seed", "planner.method", "buffer.psi_Mbps", "planner.offline_arrival_s",
+              "planner.offline_final_buffer_Mb"}
     differing = [k for k in keys if k not in ignore
                  and len({f.get(k, "(unset)") for f in flat}) > 1]
     psi_varies = len({r.psi_Mbps for r in runs}) > 1

@@ -231,3 +231,15 @@ def test_no_trace_is_an_error(tmp_path):
 def test_every_method_has_a_name_and_a_colour_of_its_own():
     assert set(plots.METHOD_NAMES) == set(plots.METHODS) == set(plots.METHOD_COLOURS)
     assert len(set(plots.METHOD_COLOURS.values())) == len(plots.METHODS)
+
+
+def test_offline_optimums_targets_do_not_label_a_run():
+    class Run:
+        def __init__(self, method, targets):
+            self.method, self.psi_Mbps, self.directory = method, 500.0, Path(method)
+            self.resolved = {"planner": {"method": method, "offline_arrival_s": targets[0],
+                                         "offline_final_buffer_Mb": targets[1]},
+                             "channel": {"power_policy": "report"}}
+    runs = [Run("proposed", (0.0, 1e9)), Run("offline_optimum", (11.9, 182.0))]
+    plots.label_runs(runs)
+    assert [r.label for r in runs] == ["proposed", "offline optimum"]
