@@ -792,6 +792,9 @@ def draw_reductions(ax, rows: Sequence[dict]) -> dict[str, tuple[np.ndarray, np.
             legend = f"paper, {name}: {value} % vs {METHOD_NAMES.get(baseline, baseline)}"
             ax.scatter([d], [value], marker="*", s=260, color=METHOD_COLOURS.get(baseline, "#ffffff"),
                        edgecolors="black", linewidths=1.0, zorder=4, label=legend)
+            # Where a curve crosses this line, the paper's number is reproduced.
+            ax.axhline(value, color=METHOD_COLOURS.get(baseline, "#ffffff"), linewidth=0.8,
+                       linestyle=(0, (2, 4)), alpha=0.8, zorder=1)
             plotted[legend] = (np.array([d]), np.array([value]))
     ax.axhline(0.0, color="#888888", linewidth=0.8)
     ax.set_xlabel("distance from the base station to the path's midpoint (m)")
