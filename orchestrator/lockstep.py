@@ -553,12 +553,13 @@ class Lockstep:
             slack_ms = (budget_end - st.safety_arrival) * 1e3
         else:
             slack_ms = sc.dt_s * 1e3 - compute_ms   # against the cycle it would have in real time
+        wall = lambda ms: min(max(ms, 0.0), p.WALL_LIMIT_MS)  # noqa: E731 - the schema's range
         stats = p.make(p.ORCHESTRATOR_STATS, st.step, st.t_s, {
-            "cycle_ms": cycle_ms,
-            "wait_ms": max(0.0, cycle_ms - compute_ms) if math.isfinite(compute_ms) else cycle_ms,
+            "cycle_ms": wall(cycle_ms),
+            "wait_ms": wall(cycle_ms - compute_ms) if math.isfinite(compute_ms) else wall(cycle_ms),
             # + the recording of the previous step, measured in run()
-            "overhead_ms": st.overhead_s * 1e3 + self._last_record_ms,
-            "slack_ms": slack_ms if math.isfinite(slack_ms) else -1e9})
+            "overhead_ms": wall(st.overhead_s * 1e3 + self._last_record_ms),
+            "slack_ms": min(max(slack_ms, -1e9), 1e9) if math.isfinite(slack_ms) else -1e9})
         # Published for live viewers; recorded from here (its echo is ignored above).
         self._publish(session, p.ORCHESTRATOR_STATS, stats)
         st.produced[p.ORCHESTRATOR_STATS] = stats

@@ -164,11 +164,15 @@ SPEED_LIMIT_MPS = 100.0        # |v| of the robot and every obstacle velocity co
 ANGLE_LIMIT_RAD = 1e6          # |theta| of the robot (not wrapped: the planner needs it continuous)
 RATE_LIMIT_MBPS = 1e7
 MAX_OBSTACLES = 1000           # obstacles in one world/state message
+#: A wall-clock figure of one step (solve, QP, compute, cycle): past ~2.8 h it is not a
+#: measurement, and a larger value would overflow what the orchestrator derives from it.
+WALL_LIMIT_MS = 1e7
 
 XY = Tuple((Num(-COORD_LIMIT_M, COORD_LIMIT_M), Num(-COORD_LIMIT_M, COORD_LIMIT_M)))
 COORD = Num(-COORD_LIMIT_M, COORD_LIMIT_M)
 SPEED = Num(-SPEED_LIMIT_MPS, SPEED_LIMIT_MPS)
 RATE = Num(0.0, RATE_LIMIT_MBPS)
+WALL_MS = Num(0.0, WALL_LIMIT_MS)
 
 COMMAND_FIELDS = {"v_mps": SPEED, "omega_radps": Num(-100.0, 100.0), "rate_Mbps": RATE}
 
@@ -178,7 +182,7 @@ SCHEMAS: dict[str, dict] = {
     DEADLINE: {},
     # The run is ending on a fault: actuators stop (v = omega = 0, no transmission).
     FAULT: {"service": Str(), "kind": Str(), "reason": Str(max_len=4000), "stop": Bool()},
-    ORCHESTRATOR_STATS: {"cycle_ms": Num(0.0), "wait_ms": Num(0.0), "overhead_ms": Num(0.0),
+    ORCHESTRATOR_STATS: {"cycle_ms": WALL_MS, "wait_ms": WALL_MS, "overhead_ms": WALL_MS,
                          # real-time mode: deadline - arrival of safety/command (negative: late)
                          "slack_ms": Num(-1e9, 1e9)},
     WORLD_STATE: {
@@ -199,12 +203,12 @@ SCHEMAS: dict[str, dict] = {
                       "plan_rate_Mbps": List(RATE, max_len=1000),
                       "plan_buffer_Mb": List(Num(-1e9, 1e9), max_len=1001),
                       "solver_ok": Bool()},
-    PLANNER_STATS: {"solve_ms": Num(0.0), "iterations": Int(0, 10**9), "status": Str()},
+    PLANNER_STATS: {"solve_ms": WALL_MS, "iterations": Int(0, 10**9), "status": Str()},
     SAFETY_COMMAND: {**COMMAND_FIELDS, "intervened": Bool(), "feasible": Bool(),
                      "nominal_source": Str(),
                      "min_barrier_m2": Num(-1e12, 1e12)},
-    SAFETY_STATS: {"qp_ms": Num(0.0), "status": Str()},
-    **{bus_stats(svc): {"compute_ms": Num(0.0), "rejected_total": Int(0, 2**62),
+    SAFETY_STATS: {"qp_ms": WALL_MS, "status": Str()},
+    **{bus_stats(svc): {"compute_ms": WALL_MS, "rejected_total": Int(0, 2**62),
                         "rejected_by_topic": List(Tuple((Str(), Int(0, 2**62))), max_len=100)}
        for svc in SERVICES},
     CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0),

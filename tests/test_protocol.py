@@ -56,6 +56,24 @@ def test_bad_messages_are_rejected(mutate):
         p.decode(p.WORLD_STATE, msgpack.packb(msg))
 
 
+@pytest.mark.parametrize("topic, field", [(p.PLANNER_STATS, "solve_ms"), (p.SAFETY_STATS, "qp_ms"),
+                                          (p.bus_stats("world"), "compute_ms"),
+                                          (p.ORCHESTRATOR_STATS, "cycle_ms")])
+def test_wall_clock_figures_have_a_physical_range(topic, field):
+    """A stranger's planner/stats with solve_ms = 1e300 once crashed the orchestrator, which
+    derives slack_ms from it (issue 15): such a value is now refused where it is decoded."""
+    good = {"solve_ms": 12.0, "iterations": 3, "status": "ok"} if topic == p.PLANNER_STATS else \
+        {"qp_ms": 1.0, "status": "ok"} if topic == p.SAFETY_STATS else \
+        {"compute_ms": 1.0, "rejected_total": 0, "rejected_by_topic": []} if topic != p.ORCHESTRATOR_STATS else \
+        {"cycle_ms": 9.0, "wait_ms": 1.0, "overhead_ms": 0.5, "slack_ms": 90.0}
+    assert p.decode(topic, p.encode(p.make(topic, 2, 0.2, good)))[field] == good[field]
+    for value in (1e300, p.WALL_LIMIT_MS * 1.01, -1.0):
+        msg = p.make(topic, 2, 0.2, {**good, field: 1.0})
+        msg[field] = value
+        with pytest.raises(p.ProtocolError):
+            p.decode(topic, msgpack.packb(msg))
+
+
 def test_bad_run_ids_are_refused():
     for bad in ("", "a/b", "a*", "x" * 65, "a b"):
         with pytest.raises(p.ProtocolError):
