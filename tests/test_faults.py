@@ -183,3 +183,51 @@ def test_infeasible_planner_and_filter_fall_back_and_are_counted(short_scenario_
     for c in cmds:   # whatever happened, the applied command respects the input bounds
         assert scenario.robot.v_min_mps - 1e-9 <= c["v_mps"] <= scenario.robot.v_max_mps + 1e-9
         assert abs(c["omega_radps"]) <= scenario.robot.omega_max_radps + 1e-9
+
+
+def _huge_stats(endpoint: str, run_id: str, stop: threading.Event, sent: list):
+    """Well-formed stats with an absurd wall-clock figure, for every step of a short run."""
+    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        while not stop.is_set() and len(sent) < 4000:
+            for step in range(25):
+                msg = p.make(p.PLANNER_STATS, step, step * 0.1,
+                             {"solve_ms": 1.0, "iterations": 1, "status": "ok"})
+                msg["solve_ms"] = 1e300
+                session.put(p.key(run_id, p.PLANNER_STATS), msgpack.packb(msg))
+                sent.append(step)
+            time.sleep(0.002)
+    finally:
+        session.close()
+
+
+def test_an_absurd_wall_clock_figure_from_a_stranger_is_refused(short_scenario_file, tmp_path,
+                                                                 no_leftover_processes):
+    """planner/stats with solve_ms = 1e300 once ended the run with a traceback (issue 15)."""
+    path = short_scenario_file(duration=2.0)
+    scenario, _ = load_scenario(path)
+    clean = Lockstep(scenario, "", tmp_path / "clean", run_id="huge").run()
+    from orchestrator.lockstep import free_port
+    port = free_port()
+    stop, sent = threading.Event(), []
+    attacker = None
+
+    def start(step, _produced):
+        nonlocal attacker
+        if step == 0:
+            attacker = threading.Thread(target=_huge_stats,
+                                        args=(f"tcp/127.0.0.1:{port}", "huge", stop, sent))
+            attacker.start()
+
+    try:
+        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id="huge", port=port,
+                            progress=start).run()
+    finally:
+        stop.set()
+        if attacker:
+            attacker.join(timeout=30)
+    assert sent and attacked.summary["reached_goal"] == clean.summary["reached_goal"]
+    assert _non_stats(clean.trace_path, "huge") == _non_stats(attacked.trace_path, "huge")
+    recorded = [m["solve_ms"] for t, _, m in read_messages(attacked.trace_path)
+                if t.endswith(p.PLANNER_STATS)]
+    assert recorded and max(recorded) < p.WALL_LIMIT_MS
