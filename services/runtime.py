@@ -11,7 +11,9 @@
    orchestrator starts the run once every service's token is there.
 4. Serve: every sample is decoded and validated (services/protocol.py) on the main
    thread; rejected ones are counted and never applied; ready reactions fire and their
-   outputs are published. Ends on the orchestrator's shutdown message, SIGTERM or SIGINT.
+   outputs are published. Ends on the orchestrator's shutdown message, SIGTERM or SIGINT,
+   when the orchestrator's liveliness token goes or its process is gone, or when a started
+   run stays silent for liveness_timeout_s (a frozen or cut-off orchestrator).
 """
 
 from __future__ import annotations
@@ -60,6 +62,14 @@ def zenoh_config(mode: str, listen: list[str] | None = None,
     return config
 
 
+def liveness_timeout_s(scenario: Scenario) -> float:
+    """How long a service waits, once the run has started, without an accepted input before
+    it leaves. The orchestrator ends a step after orchestrator.step_timeout_s at the most,
+    so an idle service hears from the run within that time (twice it, plus a margin for the
+    shutdown) unless the orchestrator is frozen or cut off."""
+    return 2.0 * scenario.orchestrator.step_timeout_s + 5.0
+
+
 def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Scenario:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -103,6 +113,8 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
             lambda s: inbox.put((_STOP, b"orchestrator gone"))
             if s.kind == zenoh.SampleKind.DELETE else None)
         token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
+        silence_s = liveness_timeout_s(scenario)
+        last_input: float | None = None   # when the last accepted input arrived (run started)
         while True:
             try:
                 topic, payload = inbox.get(timeout=0.5)
@@ -111,11 +123,20 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
                 if parent_pid is not None and os.getppid() != parent_pid:
                     print(f"{name}: orchestrator (pid {parent_pid}) is gone; leaving", file=sys.stderr)
                     break
+                # A frozen (SIGSTOP) or cut-off orchestrator keeps its token and its pid:
+                # a run that has started and then stays silent this long is over.
+                if last_input is not None and time.monotonic() - last_input > silence_s:
+                    print(f"{name}: no input for {silence_s:g} s (the orchestrator is frozen or "
+                          "unreachable); leaving", file=sys.stderr)
+                    break
                 continue
             if topic == _STOP:
                 break
+            rejected_before = sum(scheduler.rejected.values())
             for out_topic, out_message in scheduler.offer_bytes(topic, payload):
                 publishers[out_topic].put(p.encode(out_message))
+            if sum(scheduler.rejected.values()) == rejected_before:   # a stranger's junk is no sign of life
+                last_input = time.monotonic()
         if scheduler.rejected:
             print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)} "
                   f"(last: {scheduler.last_rejection})", file=sys.stderr)

@@ -231,3 +231,51 @@ def test_an_absurd_wall_clock_figure_from_a_stranger_is_refused(short_scenario_f
     recorded = [m["solve_ms"] for t, _, m in read_messages(attacked.trace_path)
                 if t.endswith(p.PLANNER_STATS)]
     assert recorded and max(recorded) < p.WALL_LIMIT_MS
+
+
+def test_services_leave_a_frozen_orchestrator(short_scenario_file, tmp_path):
+    """SIGSTOP of the orchestrator once left the services running forever (issue 15): a
+    started run that stays silent for liveness_timeout_s is over for them."""
+    import subprocess
+    import sys
+
+    from services.runtime import liveness_timeout_s
+    from tests.conftest import _children_of
+    path = short_scenario_file(duration=60.0)
+    overrides = ["--set", "orchestrator.step_timeout_s=2", "--set", "orchestrator.step_warn_s=1"]
+    scenario, _ = load_scenario(path, [("orchestrator.step_timeout_s", 2.0)])
+    silence = liveness_timeout_s(scenario)
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out",
+                             str(tmp_path / "run"), "--quiet", *overrides],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        trace = tmp_path / "run" / "trace.mcap"
+        deadline = time.monotonic() + 90
+        while not (trace.exists() and trace.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        services = _children_of(proc.pid)
+        assert len(services) == 4
+        os.kill(proc.pid, signal.SIGSTOP)
+        frozen_at = time.monotonic()
+        while any(os.path.exists(f"/proc/{pid}") and _alive(pid) for pid in services):
+            assert time.monotonic() - frozen_at < silence + 10, "services still running"
+            time.sleep(0.2)
+        left_after = time.monotonic() - frozen_at
+        assert silence - 1.0 <= left_after <= silence + 10
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+        proc.wait(timeout=30)
+    logs = (tmp_path / "run" / "logs" / "world.log").read_text()
+    assert "the orchestrator is frozen or unreachable" in logs
+
+
+def _alive(pid: int) -> bool:
+    """Not a zombie (a service that left but was not reaped by the frozen parent)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
