@@ -154,10 +154,12 @@ class Scheduler:
         self._compute_ms[step] = self._compute_ms.get(step, 0.0) + (time.perf_counter() - started) * 1e3
         out = [(topic, protocol.make(topic, step, t_s, bodies[topic])) for topic in reaction.outputs]
         if all((r.name, step) in self._fired for r in self.component.reactions):
+            # Inputs a component corrected before use (the world's clamps) count as refused.
+            refused = self.rejected + getattr(self.component, "corrected", Counter())
             out.append((self._stats_topic, protocol.make(self._stats_topic, step, t_s, {
                 "compute_ms": self._compute_ms.pop(step, 0.0),
-                "rejected_total": sum(self.rejected.values()),
-                "rejected_by_topic": sorted([t, n] for t, n in self.rejected.items())})))
+                "rejected_total": sum(refused.values()),
+                "rejected_by_topic": sorted([t, n] for t, n in refused.items())})))
         return out
 
     def _prune(self) -> None:

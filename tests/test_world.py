@@ -70,3 +70,41 @@ def test_motion_energy_hand_computed():
     assert e == pytest.approx(expected)
     # 11 m straight at 1 m/s: ~160 J of rolling (docs/model.md) plus m v a dt = 9 J to start.
     assert motion_energy_J([1.0] * 110, [0.0] * 110, robot, dt) == pytest.approx(rolling * 11 + 9.0)
+
+
+def test_inputs_beyond_the_robots_and_radios_limits_are_clamped_and_named():
+    sc = helpers.scenario()
+    core = WorldCore(sc)
+    state = core.initial_state()          # at rest, R_prev = psi, buffer L0 = 400 Mb
+    rb, dt = sc.robot, sc.dt_s
+    # Genuine: within the bounds (to 1e-6) passes bit for bit.
+    cmd = Command(rb.accel_max_mps2 * dt, 0.2, 500.0)
+    assert core.limit(state, cmd, 450.0) == (cmd, 450.0, [])
+    # Spoofed: 100 m/s from rest, 50 rad/s, 1e7 Mbps sent.
+    limited, rate, clamped = core.limit(state, Command(100.0, -50.0, 1e7), 1e7)
+    assert clamped == ["v", "omega", "rate_sent"]
+    assert limited.v_mps == pytest.approx(rb.accel_max_mps2 * dt)
+    assert limited.omega_radps == pytest.approx(max(-rb.omega_max_radps, -rb.alpha_max_radps2 * dt))
+    assert rate == pytest.approx(min(sc.channel.rate_max_Mbps, (400.0 + 500.0 * dt) / dt))
+    moved = core.advance(state, limited, rate)
+    assert math.hypot(moved.pose.x_m - state.pose.x_m, moved.pose.y_m - state.pose.y_m) <= 0.1 * dt + 1e-12
+
+
+def test_the_world_service_counts_its_clamps_with_the_rejections():
+    from services import protocol as p
+    from services.component import Scheduler
+    from services.world.component import WorldComponent
+    sc = helpers.scenario()
+    scheduler = Scheduler(WorldComponent(sc))
+    scheduler.offer(p.TICK, p.make(p.TICK, 0, 0.0, {}))
+    scheduler.offer(p.SAFETY_COMMAND, p.make(p.SAFETY_COMMAND, 0, 0.0, {
+        "v_mps": 100.0, "omega_radps": 0.0, "rate_Mbps": 500.0, "intervened": False,
+        "feasible": True, "nominal_source": "planner", "min_barrier_m2": 1.0}))
+    scheduler.offer(p.CHANNEL_TX, p.make(p.CHANNEL_TX, 0, 0.0, {
+        "rate_cmd_Mbps": 500.0, "rate_sent_Mbps": 500.0, "tx_power_W": 0.0,
+        "power_violation": False, "rate_max_power_Mbps": 1e3}))
+    out = dict(scheduler.offer(p.TICK, p.make(p.TICK, 1, 0.1, {})))
+    assert out[p.WORLD_STATE]["last_command"]["v_mps"] == pytest.approx(sc.robot.accel_max_mps2 * 0.1)
+    stats = out[p.bus_stats("world")]
+    assert stats["rejected_by_topic"] == [["safety/command v clamped", 1]]
+    assert stats["rejected_total"] == 1

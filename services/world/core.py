@@ -53,8 +53,40 @@ class WorldCore:
         return WorldState(step=0, t_s=0.0, pose=Pose(x, y, theta), buffer_Mb=sc.buffer.initial_Mb,
                           lost_Mb=0.0, sent_Mb=0.0, last_command=last, obstacles=obstacles)
 
+    def limit(self, state: WorldState, command: Command, rate_sent_Mbps: float) -> tuple[Command, float, list[str]]:
+        """The command and sent rate within what the robot and radio can do, and what was
+        out of bounds. The last line against a corrupt or spoofed input: the safety filter
+        and the channel already keep genuine ones within these bounds (to 1e-6), which
+        therefore pass bit for bit.
+
+            v     in [max(v_min, v_prev - a_max dt), min(v_max, v_prev + a_max dt)]
+            omega in [max(-omega_max, omega_prev - alpha_max dt), min(omega_max, omega_prev + alpha_max dt)]
+            R_sent in [0, min(R_max_HW, (L + psi dt) / dt)]
+        """
+        rb, dt, tol = self.scenario.robot, self.scenario.dt_s, 1e-6
+        last = state.last_command
+        bounds = {
+            "v": (max(rb.v_min_mps, last.v_mps - rb.accel_max_mps2 * dt),
+                  min(rb.v_max_mps, last.v_mps + rb.accel_max_mps2 * dt), command.v_mps),
+            "omega": (max(-rb.omega_max_radps, last.omega_radps - rb.alpha_max_radps2 * dt),
+                      min(rb.omega_max_radps, last.omega_radps + rb.alpha_max_radps2 * dt),
+                      command.omega_radps),
+            "rate_sent": (0.0, min(self.scenario.channel.rate_max_Mbps,
+                                   (state.buffer_Mb + self.scenario.buffer.psi_Mbps * dt) / dt),
+                          rate_sent_Mbps),
+        }
+        value, clamped = {}, []
+        for name, (lo, hi, x) in bounds.items():
+            span = max(abs(lo), abs(hi), 1.0) * tol
+            if x < lo - span or x > hi + span:
+                clamped.append(name)
+                x = min(max(x, lo), hi)
+            value[name] = x
+        return (Command(value["v"], value["omega"], command.rate_Mbps), value["rate_sent"], clamped)
+
     def advance(self, state: WorldState, command: Command, rate_sent_Mbps: float) -> WorldState:
-        """Apply the filtered command and the sent rate for one dt."""
+        """Apply the filtered command and the sent rate for one dt (the caller has bounded
+        them with limit())."""
         sc = self.scenario
         dt = sc.dt_s
         p = state.pose
