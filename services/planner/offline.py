@@ -15,10 +15,18 @@ Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
           e^b_k >= omega_k (omega_k - omega_{k-1}) / dt, e^b_k >= 0
           e^r_k >= +-v_k, e^r_k >= +-b omega_k                  (epigraph of max(|v|, |b omega|))
           u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max     (u_{-1} = [0, 0, psi])
-          R_k <= R^P_max(E[gamma](p_k, k))                      (hard: R = 0 always meets it)
-          0 <= L_k <= L_max - m_L,   L_K <= L_K^target
+          R_k <= R^P_max(E[gamma](p_k, k))          (power policy 'clip' only, see below)
+          0 <= L_k <= L_max - m_L,   L_K <= L_K^target + s,  s >= 0, cost DELIVERY_PENALTY s
           |p_k - c_o(k)|^2 >= (r_safe + m_c)^2,  p_k in the workspace   (k >= 1)
           |p_k - goal| >= goal_tolerance (k < K),  |p_K - goal| <= goal_tolerance / 2
+
+Under the default power policy 'report' the proposed method may send above P_max and pays
+the energy (a power violation); the bound is held to the same terms, so above P_max is
+priced, not forbidden (with it forbidden, a proposed run that sent through a shadow could
+not be matched: measured, the problem failed in 10 of 20 random scenarios). Under 'clip'
+the radio cannot exceed P_max and the constraint holds. The slack s keeps the problem
+feasible when the delivery cannot be matched; it is priced far above any energy, so it is
+zero whenever the target can be met, and the run's status says when it was not.
 
 The epigraph variables make the motion energy, the paper's Pioneer model with its max()
 terms, exact at the optimum without smoothing it. E[gamma] is the NMPC's own prediction
@@ -51,6 +59,8 @@ from services.world.core import WorldCore
 #: Gains of the tracking feedback (Kanayama et al. 1990): along-track (1/s), cross-track
 #: (1/m^2 per m/s) and heading (1/m per m/s, as omega = ... + v_r (k_y e_y + k_th sin e_th)).
 TRACK_GAIN_X, TRACK_GAIN_Y, TRACK_GAIN_THETA = 1.0, 4.0, 2.0
+#: Cost per Mb of delivery short of the target (J per Mb, far above any energy per Mb).
+DELIVERY_PENALTY = 1e4
 #: After the plan ends short of the goal: head for it at this speed.
 FINISH_SPEED_MPS = 0.3
 #: A tiny cost on input changes keeps the problem's degenerate directions (e.g. omega
@@ -163,7 +173,8 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
             opti.subject_to(Er[k] >= bound)
         centres = [(o.x_m, o.y_m) for o in obstacles[k]]
         cnr = model._expected_cnr_dB(z[0], z[1], centres, [(r, 1.0) for r in blocking])
-        opti.subject_to(u[2] <= model._rate_max_power_Gbps(cnr))
+        if sc.channel.power_policy == "clip":
+            opti.subject_to(u[2] <= model._rate_max_power_Gbps(cnr))
         objective += (m * Ea[k] + inertia * Eb[k] + rolling * Er[k]) * dt
         objective += model._tx_power_W(u[2], cnr) * dt
         objective += REGULARISATION * ca.sumsqr(u[:2] - before[:2])
@@ -180,8 +191,11 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
     for k in range(1, K):
         opti.subject_to((Z[0, k] - gx) ** 2 + (Z[1, k] - gy) ** 2 >= (rb.goal_tolerance_m + ARRIVAL_MARGIN_M) ** 2)
     opti.subject_to((Z[0, K] - gx) ** 2 + (Z[1, K] - gy) ** 2 <= (0.5 * rb.goal_tolerance_m) ** 2)
-    opti.subject_to(Z[3, K] <= min(final_buffer_Mb, cap_Mb))
-    opti.minimize(objective)
+    shortfall = opti.variable()
+    opti.subject_to(shortfall >= 0)
+    opti.subject_to(Z[3, K] <= min(final_buffer_Mb, cap_Mb) + shortfall)
+    opti.set_initial(shortfall, max(float(guess_z[-1, 3]) - min(final_buffer_Mb, cap_Mb), 0.0))
+    opti.minimize(objective + DELIVERY_PENALTY * shortfall)
 
     gu = guess_u.T.copy()
     gu[2] /= 1000.0
@@ -207,6 +221,9 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
     states = np.array(value(Z)).T
     inputs = np.array(value(U)).T
     inputs[:, 2] = np.clip(inputs[:, 2], 0.0, model.rate_max_Gbps) * 1000.0
+    short_Mb = float(value(shortfall))
+    if short_Mb > 1e-3:
+        status = f"{status}:delivery_short_by_{short_Mb:.1f}_Mb"
     return OfflinePlan(states=states, inputs=inputs, expected_J=float(value(objective)),
                        success=success, status=status, solve_ms=solve_ms)
 
@@ -243,7 +260,7 @@ class OfflineOptimumPlanner:
         uidx = np.minimum(np.arange(k, k + N), self.steps - 1)
         planned = self.plan.states[idx]
         inputs = self.plan.inputs[uidx]
-        status = "offline_optimum" if self.plan.success else f"offline_optimum:{self.plan.status}"
+        status = f"offline_optimum:{self.plan.status}"
         return PlannerOutput(
             command=command,
             plan_xy=tuple((float(x), float(y)) for x, y in planned[:, :2]),
