@@ -102,7 +102,7 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
                                        lambda s, topic=topic: inbox.put((topic, s.payload.to_bytes())))
             for topic in sorted(component.reads)]
         subscribers.append(session.declare_subscriber(
-            p.key(run_id, p.SHUTDOWN), lambda s: inbox.put((_STOP, b"shutdown"))))
+            p.key(run_id, p.SHUTDOWN), lambda s: inbox.put((p.SHUTDOWN, s.payload.to_bytes()))))
         encoding = zenoh.Encoding(p.ENCODING)
         publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
                       for topic in component.writes}
@@ -132,6 +132,14 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
                 continue
             if topic == _STOP:
                 break
+            if topic == p.SHUTDOWN:
+                # Only a well-formed shutdown ends the service; junk on the key is counted.
+                try:
+                    p.decode(p.SHUTDOWN, payload)
+                    break
+                except p.ProtocolError as exc:
+                    scheduler.reject(p.SHUTDOWN, str(exc))
+                    continue
             rejected_before = sum(scheduler.rejected.values())
             for out_topic, out_message in scheduler.offer_bytes(topic, payload):
                 publishers[out_topic].put(p.encode(out_message))

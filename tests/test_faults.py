@@ -280,3 +280,46 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
 
+
+
+def _junk_shutdowns(endpoint: str, run_id: str, stop: threading.Event, sent: list):
+    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        while not stop.is_set() and len(sent) < 2000:
+            for payload in (b"\x00", b"x", msgpack.packb({"reason": 1})):
+                session.put(p.key(run_id, p.SHUTDOWN), payload)
+                sent.append(payload)
+            time.sleep(0.002)
+    finally:
+        session.close()
+
+
+def test_junk_on_the_shutdown_key_does_not_end_the_services(short_scenario_file, tmp_path,
+                                                            no_leftover_processes):
+    """One byte on orchestrator/shutdown once made every service exit (issue 15); now only
+    a well-formed shutdown does. (A well-formed one from a stranger still would:
+    authenticity is not done.)"""
+    path = short_scenario_file(duration=2.0)
+    scenario, _ = load_scenario(path)
+    clean = Lockstep(scenario, "", tmp_path / "clean", run_id="shut").run()
+    from orchestrator.lockstep import free_port
+    port = free_port()
+    stop, sent = threading.Event(), []
+    attacker = None
+
+    def start(step, _produced):
+        nonlocal attacker
+        if step == 0:
+            attacker = threading.Thread(target=_junk_shutdowns,
+                                        args=(f"tcp/127.0.0.1:{port}", "shut", stop, sent))
+            attacker.start()
+
+    try:
+        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id="shut", port=port,
+                            progress=start).run()
+    finally:
+        stop.set()
+        if attacker:
+            attacker.join(timeout=30)
+    assert sent
+    assert _non_stats(clean.trace_path, "shut") == _non_stats(attacked.trace_path, "shut")
