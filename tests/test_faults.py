@@ -26,6 +26,33 @@ def _non_stats(trace, run_id):
             if not p.is_stats(p.topic_of(run_id, k))]
 
 
+def _clean_and_attacked(path, tmp_path, run_id: str, attack):
+    """The same short run twice: alone, and with ``attack(endpoint, run_id, stop, sent)``
+    publishing from another Zenoh session from step 0 on. Returns (clean, attacked, sent)."""
+    from orchestrator.lockstep import free_port
+    scenario, _ = load_scenario(path)
+    clean = Lockstep(scenario, "", tmp_path / "clean", run_id=run_id).run()
+    port = free_port()
+    stop, sent = threading.Event(), []
+    attacker = None
+
+    def start(step, _produced):
+        nonlocal attacker
+        if step == 0:
+            attacker = threading.Thread(target=attack,
+                                        args=(f"tcp/127.0.0.1:{port}", run_id, stop, sent))
+            attacker.start()
+
+    try:
+        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id=run_id, port=port,
+                            progress=start).run()
+    finally:
+        stop.set()
+        if attacker:
+            attacker.join(timeout=30)
+    return clean, attacked, sent
+
+
 def test_realtime_planner_late_falls_back_and_is_recorded(short_scenario_file, tmp_path,
                                                           no_leftover_processes):
     scenario, _ = load_scenario(short_scenario_file(duration=3.0), [("orchestrator.realtime", True)])
@@ -204,28 +231,8 @@ def _huge_stats(endpoint: str, run_id: str, stop: threading.Event, sent: list):
 def test_an_absurd_wall_clock_figure_from_a_stranger_is_refused(short_scenario_file, tmp_path,
                                                                  no_leftover_processes):
     """planner/stats with solve_ms = 1e300 once ended the run with a traceback (issue 15)."""
-    path = short_scenario_file(duration=2.0)
-    scenario, _ = load_scenario(path)
-    clean = Lockstep(scenario, "", tmp_path / "clean", run_id="huge").run()
-    from orchestrator.lockstep import free_port
-    port = free_port()
-    stop, sent = threading.Event(), []
-    attacker = None
-
-    def start(step, _produced):
-        nonlocal attacker
-        if step == 0:
-            attacker = threading.Thread(target=_huge_stats,
-                                        args=(f"tcp/127.0.0.1:{port}", "huge", stop, sent))
-            attacker.start()
-
-    try:
-        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id="huge", port=port,
-                            progress=start).run()
-    finally:
-        stop.set()
-        if attacker:
-            attacker.join(timeout=30)
+    clean, attacked, sent = _clean_and_attacked(short_scenario_file(duration=2.0), tmp_path,
+                                                "huge", _huge_stats)
     assert sent and attacked.summary["reached_goal"] == clean.summary["reached_goal"]
     assert _non_stats(clean.trace_path, "huge") == _non_stats(attacked.trace_path, "huge")
     recorded = [m["solve_ms"] for t, _, m in read_messages(attacked.trace_path)
@@ -299,27 +306,7 @@ def test_junk_on_the_shutdown_key_does_not_end_the_services(short_scenario_file,
     """One byte on orchestrator/shutdown once made every service exit (issue 15); now only
     a well-formed shutdown does. (A well-formed one from a stranger still would:
     authenticity is not done.)"""
-    path = short_scenario_file(duration=2.0)
-    scenario, _ = load_scenario(path)
-    clean = Lockstep(scenario, "", tmp_path / "clean", run_id="shut").run()
-    from orchestrator.lockstep import free_port
-    port = free_port()
-    stop, sent = threading.Event(), []
-    attacker = None
-
-    def start(step, _produced):
-        nonlocal attacker
-        if step == 0:
-            attacker = threading.Thread(target=_junk_shutdowns,
-                                        args=(f"tcp/127.0.0.1:{port}", "shut", stop, sent))
-            attacker.start()
-
-    try:
-        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id="shut", port=port,
-                            progress=start).run()
-    finally:
-        stop.set()
-        if attacker:
-            attacker.join(timeout=30)
+    clean, attacked, sent = _clean_and_attacked(short_scenario_file(duration=2.0), tmp_path,
+                                                "shut", _junk_shutdowns)
     assert sent
     assert _non_stats(clean.trace_path, "shut") == _non_stats(attacked.trace_path, "shut")
