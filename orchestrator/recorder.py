@@ -7,7 +7,9 @@ The conversion is lossless for our messages (numbers, booleans, strings, lists, 
 
 The scenario (the file as written, and the resolved settings) and the package versions
 are MCAP metadata records. The writer flushes a chunk after every step, so a crash loses
-at most the step in progress.
+at most the step in progress; and the file is a valid MCAP after every step, not only at
+the end (_CrashSafeFile): a run killed with SIGKILL leaves a trace that the official reader
+(``mcap.reader.make_reader``) opens as it is, up to the last completed step.
 
 Encoding and writing happen on a writer thread, off the orchestrator's critical path: the
 orchestrator hands over the step's messages and goes on with the next tick while the
@@ -22,14 +24,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import queue
 import threading
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Iterator
 
+from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from services import protocol as p
 
@@ -73,12 +78,70 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def _provisional_end() -> bytes:
+    """What ends the file between steps: a DataEnd, a Footer that points to no summary
+    section, and the closing magic. A reader that finds no summary reads the records in
+    order (mcap's SeekingReader falls back to its NonSeekingReader)."""
+    builder = RecordBuilder()
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return builder.end() + MCAP0_MAGIC
+
+
+class _CrashSafeFile:
+    """The stream the MCAP writer writes to.
+
+    Its bytes collect in memory; each flush (one per step) writes them with one pwrite at
+    the end of the data so far, followed by the provisional end, which the next flush
+    overwrites. Killed at any moment, the file therefore ends either in the previous
+    step's provisional end or in this one's: it opens with make_reader, with every step
+    recorded up to the last flush. ``close`` writes the real end (summary and footer) and
+    cuts off what is left of the provisional one.
+
+    Why not the writer's own file: mcap's Writer writes a chunk in several writes, and a
+    file without a footer cannot be opened (RecordLengthLimitExceeded), which is what a
+    SIGKILL left before.
+    """
+
+    _END = _provisional_end()
+
+    def __init__(self, path: Path):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._pos = 0               # where the data written so far ends in the file
+        self._pending = bytearray()
+
+    def write(self, data) -> int:
+        self._pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos + len(self._pending)
+
+    def flush(self, final: bool = False) -> None:
+        if self._fd < 0:
+            return
+        data = bytes(self._pending) + (b"" if final else self._END)
+        written = 0
+        while written < len(data):
+            written += os.pwrite(self._fd, data[written:], self._pos + written)
+        self._pos += len(self._pending)
+        self._pending.clear()
+
+    def close(self) -> None:
+        if self._fd < 0:
+            return
+        self.flush(final=True)
+        os.ftruncate(self._fd, self._pos)
+        os.close(self._fd)
+        self._fd = -1
+
+
 class Recorder:
     def __init__(self, path: Path, run_id: str, scenario_text: str, scenario_resolved: dict,
                  extra_metadata: dict[str, str] | None = None):
         self.path = Path(path)
         self.run_id = run_id
-        self._file = open(self.path, "wb")
+        self._file = _CrashSafeFile(self.path)
         # Chunks stay small (we flush every step anyway); zstd keeps the file compact.
         self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="mmwave-cosim")
