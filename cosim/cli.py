@@ -135,7 +135,8 @@ def cmd_run(args) -> int:
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
                           spawn_services=not (args.external_services or args.zenoh_config),
-                          zenoh_config_file=args.zenoh_config).run()
+                          zenoh_config_file=args.zenoh_config,
+                          secret_file=args.secret_file).run()
     except RunInterrupted as exc:
         print(f"\ncosim run: {exc}; the trace is closed and readable: {out / 'trace.mcap'} "
               f"(fault record {out / 'fault.json'})", file=sys.stderr)
@@ -367,7 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--port", type=int, help="the orchestrator's loopback port (default: a free one)")
     run.add_argument("--external-services", action="store_true",
                      help="do not start the services; wait for services started by hand with "
-                          "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT`")
+                          "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT "
+                          "--secret-file FILE`")
+    run.add_argument("--secret-file", metavar="FILE",
+                     help="with --external-services: the run's secret, which every message is "
+                          "authenticated with (read if it exists, else created with mode 600; "
+                          "default DIR/run.secret). Give the same file to every service")
     run.add_argument("--zenoh-config", metavar="FILE",
                      help="the orchestrator's Zenoh JSON5 configuration (router with TLS and an ACL "
                           "for services on other hosts: see deploy/); implies --external-services")

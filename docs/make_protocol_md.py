@@ -33,18 +33,42 @@ messages and the cores' types. This page is generated from it (`docs/make_protoc
   ids never share a key.
 
 ## Run life cycle
-1. The orchestrator declares a queryable on `{p.ROOT}/<run_id>/orchestrator/config` that
-   replies with the run's resolved scenario (msgpack of the settings dict).
-2. Each service starts (`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT`),
-   queries the config, builds its core, subscribes to its inputs, and then declares the
-   liveliness token `{p.ROOT}/<run_id>/alive/<service>`.
-3. With all four tokens present, the orchestrator ticks step 0, 1, ... (below).
+1. The orchestrator creates the run's secret ({p.SECRET_BYTES} random bytes) and declares a
+   queryable on `{p.ROOT}/<run_id>/orchestrator/config` that replies with the run's
+   resolved scenario (msgpack of the settings dict), tagged (below).
+2. Each service starts (`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
+   --secret-stdin`; the orchestrator writes the secret into its stdin), queries the config
+   (an untagged or wrongly tagged reply is ignored), builds its core, subscribes to its
+   inputs, declares the liveliness token `{p.ROOT}/<run_id>/alive/<service>` and publishes
+   `<service>/ready`.
+3. With the four services' ready messages in, the orchestrator ticks step 0, 1, ... (below).
 4. At the end it publishes `{p.SHUTDOWN}`; the services undeclare their tokens and exit
    (SIGTERM, then SIGKILL, for one that does not).
 
-A token that disappears during the run (the process died) or a step whose messages do not
-all arrive within `orchestrator.step_timeout_s` ends the run with an error naming the
-service and the step (exit code 1); the orchestrator then publishes `{p.FAULT}`.
+A service whose process ends (or, for one started by hand, whose last token is withdrawn)
+ends the run as "died"; a step whose messages do not all arrive within
+`orchestrator.step_timeout_s` ends it as "timeout", naming the first service in cycle order
+that still owes a message (a frozen process keeps its token until the link's lease expires:
+it is reported as the timeout it is). Either way the error names the service and the step
+(exit code 1) and the orchestrator publishes `{p.FAULT}`. A service leaves on the
+orchestrator's shutdown, when the orchestrator's process or its last token is gone, or
+when a started run stays silent for `2 step_timeout_s + 5` s (a frozen orchestrator).
+
+## Authenticity
+Any local process can connect to a loopback port and publish on a run's keys, so every
+message of a run carries, as its Zenoh attachment, a {p.TAG_BYTES}-byte tag: keyed BLAKE2b
+with the run's secret over the key (length-prefixed) and the payload (which holds the
+step). Only the run's own processes hold the secret: the orchestrator hands it to the
+services it starts through a pipe on their stdin, never in argv, the environment or a key;
+a service started by hand reads it from a file only its user can read (`--secret-file`,
+mode 600; `cosim run --external-services --secret-file FILE` creates it). A receiver drops,
+on the transport's thread and before decoding, a sample whose key is not one of the run's
+topics, whose payload is longer than the topic's largest valid message, or whose tag is
+missing or wrong; the drops are counted with the rejections. This covers the control keys
+(shutdown, deadline, fault, config) and readiness (`<service>/ready`) too; liveliness tokens
+cannot carry a tag, so a withdrawn token is only a hint that is checked (the process, or a
+liveliness query). The run's own processes trust each other: the tag says "from this run",
+not which of its processes sent it.
 
 ## One step k
 Every message carries the header `v` (protocol version), `step` (k) and `t_s` (k dt,
@@ -71,12 +95,20 @@ seed: the same scenario and seed give identical messages (topic, log time, paylo
 every time (`tests/test_lockstep.py`).
 
 ## Validation
-`protocol.decode` rejects, with `ProtocolError`: bytes that are not msgpack; a message
-that is not a map; a missing or unknown field; a wrong type (a boolean is not a number);
-NaN or infinite numbers; values outside the schema's range; another protocol version; an
-unknown topic. A service counts rejections per topic (in its `bus/stats`) and never
-applies them; the orchestrator also rejects a message of another step than the current
-one and a duplicate.
+`protocol.decode` rejects, with `ProtocolError`: a payload longer than its topic's largest
+valid message (`MAX_PAYLOAD_BYTES`, derived from the schema below); bytes that are not
+msgpack; a message that is not a map; a missing or unknown field; a wrong type (a boolean is
+not a number); NaN or infinite numbers; values outside the schema's range; another protocol
+version; an unknown topic. A service counts rejections per topic (in its `bus/stats`) and
+never applies them; the orchestrator also rejects a message of another step than the
+current one and a duplicate. The world clamps a command or rate outside what the robot and
+the radio can do to their limits before applying it, and counts it.
+
+Steps are applied in order: a service accepts messages from one step behind to one step
+ahead of the newest it has seen, holds a message for a step it has not reached, and fires
+each reaction for step k only after it fired for k-1. A second message for a (topic, step)
+it already holds is refused; with the tags, only a repeat of the genuine message can get
+that far.
 
 ## Recording (MCAP)
 `DIR/trace.mcap` has one channel per key (topic = the full key `{p.ROOT}/<run_id>/<topic>`),
@@ -119,6 +151,7 @@ NOTES = {
     "orchestrator/stats.slack_ms": "real-time mode: deadline minus the arrival of "
                                    "safety/command (negative: late)",
     "orchestrator/fault.stop": "actuators stop (v = omega = 0, no transmission)",
+    **{f"{p.ready(svc)}.pid": "the service's process id" for svc in p.SERVICES},
 }
 
 

@@ -110,7 +110,7 @@ def run_one(spec: RunSpec, version: str) -> dict:
     base = {**spec.labels, "run_key": key, "code_version": version, "out_dir": str(out),
             "overrides": {k: v for k, v in spec.overrides}}
     try:
-        result = Lockstep(scenario, text, out).run()
+        result = Lockstep(scenario, text, out, summary_fields={**base, "status": "ok"}).run()
         summary = {**result.summary, **base, "status": "ok"}
     except RunInterrupted:
         raise   # Ctrl-C: stop the batch, do not go on with the next run

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
+from collections import Counter
 import math
 import os
 import queue
@@ -45,8 +47,11 @@ from orchestrator.recorder import Recorder
 from orchestrator.offline_targets import with_offline_targets
 from services import dataflow, threads
 from services import protocol as p
-from services.runtime import zenoh_config
+from services.runtime import Inbox, read_secret, write_secret_file, zenoh_config
 from services.settings import Scenario
+
+
+TOKEN_GONE = "__token_gone__"   # inbox event: a service's liveliness token was withdrawn
 
 
 class RunError(RuntimeError):
@@ -127,7 +132,13 @@ class RunResult:
     summary: dict
     out_dir: Path
     trace_path: Path
-    messages: list[tuple[str, dict]]
+
+    @property
+    def messages(self) -> list[tuple[str, dict]]:
+        """(topic, message) of every recorded message, read back from the trace: the
+        orchestrator does not keep a run's messages (its memory stays flat in run length)."""
+        from orchestrator.recorder import read_messages
+        return [(p.topic_of(self.summary["run_id"], k), m) for k, _t, m in read_messages(self.trace_path)]
 
 
 def free_port() -> int:
@@ -152,7 +163,8 @@ class Lockstep:
     def __init__(self, scenario: Scenario, scenario_text: str, out_dir: Path,
                  run_id: str | None = None, port: int | None = None,
                  progress: Callable[[int, dict], None] | None = None,
-                 spawn_services: bool = True, zenoh_config_file: str | None = None):
+                 spawn_services: bool = True, zenoh_config_file: str | None = None,
+                 secret_file: str | Path | None = None, summary_fields: dict | None = None):
         try:   # offline_optimum: its targets come from the proposed run (recorded with the run)
             self.scenario = with_offline_targets(scenario)
         except ValueError as exc:
@@ -166,6 +178,16 @@ class Lockstep:
         # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
         self.spawn_services = spawn_services
         self.zenoh_config_file = zenoh_config_file
+        # Written into summary.json with the run's figures (a batch's run key), in one write.
+        self.summary_fields = dict(summary_fields or {})
+        # The run's secret: every message of the run carries a tag made with it
+        # (services/protocol.py, "authenticity"). Spawned services get it on stdin; services
+        # started by hand read ``secret_file`` (created, mode 600, if it does not exist).
+        if secret_file is None and not spawn_services:
+            secret_file = self.out_dir / "run.secret"
+        self.secret_file = Path(secret_file) if secret_file else None
+        self.secret = self._load_or_create_secret() if self.secret_file else p.new_secret()
+        self.gate = p.Gate(self.run_id, self.secret)
         # The cycle is derived from the services' declared contracts and checked here,
         # when the run is set up (services/dataflow.py).
         self.cycle = dataflow.cycle()
@@ -185,9 +207,24 @@ class Lockstep:
         self._late_planner: dict[int, float] = {}
         self._planner_topics = {t for t, svc in self.cycle.producer.items() if svc == "planner"}
         self.late_messages: list[tuple[str, dict, float]] = []
+        self._late_taken: set[tuple[str, int]] = set()
+        self._ready_topics = {p.ready(name) for name in p.SERVICES}
+        self._tokens_lock = threading.Lock()
+        self._tokens_gone: set[str] = set()
+        self.inbox: Inbox | None = None
+        self._session: zenoh.Session | None = None
         self.lateness_ms: list[float] = []
 
     # ------------------------------------------------------------------ processes
+    def _load_or_create_secret(self) -> bytes:
+        path = self.secret_file
+        try:
+            if path.exists():
+                return read_secret(str(path), from_stdin=False)
+            return write_secret_file(path)
+        except (p.ProtocolError, OSError) as exc:
+            raise RunError(f"the run's secret: {exc}", service="orchestrator", kind="startup") from None
+
     def _start_services(self, endpoint: str) -> None:
         env = threads.single_threaded_env()
         logs = self.out_dir / "logs"
@@ -196,11 +233,18 @@ class Lockstep:
             log = open(logs / f"{name}.log", "wb")
             self.procs[name] = subprocess.Popen(
                 [sys.executable, "-m", f"services.{name}", "--run-id", self.run_id,
-                 "--endpoint", endpoint,
+                 "--endpoint", endpoint, "--secret-stdin",
                  "--startup-timeout-s", str(self.scenario.orchestrator.startup_timeout_s),
                  "--parent-pid", str(os.getpid())],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
+                stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=env)
             log.close()
+            # The secret goes through the pipe: argv and the environment are readable by
+            # other users (ps, /proc/PID/environ of the same user only, but argv by all).
+            try:
+                self.procs[name].stdin.write(p.secret_text(self.secret).encode())
+                self.procs[name].stdin.close()
+            except BrokenPipeError:
+                pass   # the process died at once: _wait_ready reports it
 
     def _dead_service(self) -> str | None:
         for name, proc in self.procs.items():
@@ -227,8 +271,7 @@ class Lockstep:
     def _stop_services(self, session: zenoh.Session | None) -> None:
         if session is not None:
             try:
-                session.put(p.key(self.run_id, p.SHUTDOWN),
-                            p.encode(p.make(p.SHUTDOWN, 0, 0.0, {"reason": "run ended"})))
+                self._publish(session, p.SHUTDOWN, p.make(p.SHUTDOWN, 0, 0.0, {"reason": "run ended"}))
             except Exception:  # noqa: BLE001 - shutting down regardless
                 pass
         for proc in self.procs.values():
@@ -277,25 +320,24 @@ class Lockstep:
             (self.out_dir / stale).unlink(missing_ok=True)
         listen = self._listen_endpoints()
         endpoint = ", ".join(listen)
-        inbox: queue.Queue = queue.Queue()
+        inbox = self.inbox = Inbox(self.gate, set(p.SCHEMAS))
         session = recorder = None
-        messages: list[tuple[str, dict]] = []
+        builder = metrics.SummaryBuilder(sc)   # the summary, step by step (no message kept)
         trace_path = self.out_dir / "trace.mcap"
         fault: RunError | None = None
         try:
-            session = zenoh.open(zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
+            session = self._session = zenoh.open(
+                zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
             config_key = p.config_key(self.run_id)
+            config_tag = p.seal(self.secret, config_key, config_payload)
             queryable = session.declare_queryable(
-                config_key, lambda q: q.reply(config_key, config_payload))
-            subscriber = session.declare_subscriber(
-                p.run_keys(self.run_id),
-                lambda s: inbox.put(("msg", str(s.key_expr), s.payload.to_bytes())))
+                config_key, lambda q: q.reply(config_key, config_payload, attachment=config_tag))
+            subscriber = session.declare_subscriber(p.run_keys(self.run_id), inbox.put)
+            # A withdrawn service token is a hint, not proof (anyone can declare one on the
+            # key and withdraw it): _token_gone checks the process, or asks the router.
             liveliness = session.liveliness().declare_subscriber(
-                p.liveliness_prefix(self.run_id),
-                lambda s: inbox.put(("alive", p.service_of_liveliness(self.run_id, str(s.key_expr)),
-                                     s.kind == zenoh.SampleKind.PUT)),
-                history=True)
+                p.liveliness_prefix(self.run_id), self._on_token)
             orchestrator_token = session.liveliness().declare_token(
                 p.liveliness_key(self.run_id, "orchestrator"))
             with self._trace_section():
@@ -307,8 +349,8 @@ class Lockstep:
             else:
                 how = (f"--zenoh-config <its config> (router at {endpoint})" if self.zenoh_config_file
                        else f"--endpoint {endpoint}")
-                print(f"waiting for services: cosim service NAME --run-id {self.run_id} {how}",
-                      file=sys.stderr, flush=True)
+                print(f"waiting for services: cosim service NAME --run-id {self.run_id} {how} "
+                      f"--secret-file {self.secret_file}", file=sys.stderr, flush=True)
             self._wait_ready(inbox)
             for step in range(sc.max_steps + 1):
                 self.current_step = step
@@ -318,10 +360,10 @@ class Lockstep:
                     for topic in (*self.cycle.order, p.ORCHESTRATOR_STATS):
                         if topic in produced:   # real time: a late planner's messages come later
                             recorder.write(topic, produced[topic])
-                            messages.append((topic, produced[topic]))
+                            builder.add(topic, produced[topic])
                     for topic, message, lateness_ms in self.late_messages:
                         recorder.write(topic, message)
-                        messages.append((topic, message))
+                        builder.add(topic, message)
                         self.lateness_ms.append(lateness_ms)
                     self.late_messages = []
                     recorder.flush()
@@ -344,14 +386,18 @@ class Lockstep:
                 recorder.close()
             if session is not None:
                 session.close()
-        summary = metrics.summarize(sc, messages)
+        summary = builder.summary()
         summary["run_id"] = self.run_id
         summary["status"] = "ok"
-        summary["rejected_messages"]["orchestrator"] = dict(self.rejected)
+        summary["rejected_messages"]["orchestrator"] = dict(Counter(self.rejected) + inbox.counts())
         if sc.orchestrator.realtime:
-            summary.update(metrics.realtime_summary(messages, self.lateness_ms))
-        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        return RunResult(summary, self.out_dir, trace_path, messages)
+            summary.update(builder.realtime_summary(self.lateness_ms))
+        summary.update(self.summary_fields)
+        # Atomically: a batch that is interrupted now finds either no summary or this one.
+        tmp = self.out_dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, self.out_dir / "summary.json")
+        return RunResult(summary, self.out_dir, trace_path)
 
     def _record_fault(self, session, recorder: Recorder | None, fault: RunError) -> None:
         """Stop the robot, keep every message received so far, and say what happened."""
@@ -364,8 +410,7 @@ class Lockstep:
                        "reason": str(fault)[:4000], "stop": True})
         if session is not None:
             try:
-                session.put(p.key(self.run_id, p.FAULT), p.encode(stop),
-                            encoding=zenoh.Encoding(p.ENCODING))
+                self._publish(session, p.FAULT, stop)
             except Exception:  # noqa: BLE001 - the fault record below matters more
                 pass
         if recorder is not None:
@@ -382,7 +427,8 @@ class Lockstep:
         if pub is None:
             pub = self._publishers[topic] = session.declare_publisher(
                 p.key(self.run_id, topic), encoding=zenoh.Encoding(p.ENCODING))
-        pub.put(p.encode(message))
+        payload = p.encode(message)
+        pub.put(payload, attachment=self.gate.tag(topic, payload))
 
     def _listen_endpoints(self) -> list[str]:
         """Where the router listens: loopback on a free (or the given) port by default; with
@@ -397,9 +443,45 @@ class Lockstep:
             listen = [e.split("#")[0].rsplit(":", 1)[0] + f":{self.port}" for e in listen]
         return list(listen)
 
-    def _wait_ready(self, inbox: queue.Queue) -> None:
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        """Liveliness callback (Zenoh's thread): note a withdrawn service token; the main
+        loop checks it (_token_gone)."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        name = p.service_of_liveliness(self.run_id, str(sample.key_expr))
+        if name in p.SERVICES:
+            with self._tokens_lock:
+                self._tokens_gone.add(name)
+            self.inbox.notify(TOKEN_GONE, once=True)
+
+    def _token_gone(self, step: int | None) -> None:
+        """A service token was withdrawn: the service died if its process has ended (a
+        service we started) or no token of it is left (one started by hand). A process that
+        is still there but frozen keeps its token until the link's lease expires; it is
+        named by the step's timeout, as what it is."""
+        self.inbox.handled(TOKEN_GONE)
+        with self._tokens_lock:
+            names, self._tokens_gone = sorted(self._tokens_gone), set()
+        for name in names:
+            proc = self.procs.get(name)
+            if proc is not None:
+                if proc.poll() is not None:
+                    raise self._died(name, step)
+            elif not self._token_present(name):
+                raise self._died(name, step)
+
+    def _token_present(self, name: str) -> bool:
+        try:
+            return any(r.ok is not None for r in self._session.liveliness().get(
+                p.liveliness_key(self.run_id, name), timeout=1.0))
+        except Exception:  # noqa: BLE001 - no answer is no token
+            return False
+
+    def _wait_ready(self, inbox: Inbox) -> None:
+        """Until every service has published its authenticated ready message."""
         deadline = time.monotonic() + self.scenario.orchestrator.startup_timeout_s
         ready: set[str] = set()
+        ready_topics = {p.ready(name): name for name in p.SERVICES}
         while ready != set(p.SERVICES):
             dead = self._dead_service()
             if dead:
@@ -411,12 +493,19 @@ class Lockstep:
                                f"{self.scenario.orchestrator.startup_timeout_s:.0f} s "
                                f"(see {self.out_dir / 'logs'})", service=missing, kind="startup")
             try:
-                kind, *rest = inbox.get(timeout=min(remaining, 0.2))
+                topic, payload = inbox.queue.get(timeout=min(remaining, 0.2))
             except queue.Empty:
                 continue
-            if kind == "alive" and rest[0] in p.SERVICES:
-                name, present = rest
-                (ready.add if present else ready.discard)(name)
+            if topic == TOKEN_GONE:
+                self._token_gone(None)
+            elif topic in ready_topics:
+                try:
+                    message = p.decode(topic, payload)
+                except p.ProtocolError:
+                    self.rejected[topic] = self.rejected.get(topic, 0) + 1
+                    continue
+                if message["service"] == ready_topics[topic]:
+                    ready.add(ready_topics[topic])
 
     def _step(self, session: zenoh.Session, inbox: queue.Queue, step: int) -> dict[str, dict]:
         """One step k: tick, then take the step's messages as they come until every
@@ -490,33 +579,35 @@ class Lockstep:
         now = time.perf_counter()
         wake = min(t for t in (st.timeout_at, st.warn_at, st.realtime_deadline) if t is not None)
         try:
-            kind, *rest = inbox.get(timeout=max(0.001, min(wake - now, 0.2)))
+            topic, payload = inbox.queue.get(timeout=max(0.001, min(wake - now, 0.2)))
         except queue.Empty:
             dead = self._dead_service()
             if dead:
                 raise self._died(dead, st.step) from None
             return None
-        if kind == "alive":
-            name, present = rest
-            if not present and name in p.SERVICES:
-                raise self._died(name, st.step)
+        if topic == TOKEN_GONE:
+            self._token_gone(st.step)
             return None
-        return tuple(rest)
+        return topic, payload
 
     def _take(self, event: tuple, st: "_StepState") -> None:
         """Decode one message and file it: this step's, a late planner answer, or rejected."""
-        keyexpr, payload = event
+        topic, payload = event   # through the gate: one of the run's topics, authenticated
         work_started = time.perf_counter()
-        topic = p.topic_of(self.run_id, keyexpr)
-        if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT):
-            return
+        if topic in (p.SHUTDOWN, p.ORCHESTRATOR_STATS, p.FAULT) or topic in self._ready_topics:
+            return   # our own messages, echoed (the tick's echo is how the step starts)
         try:
             message = p.decode(topic, payload)
         except p.ProtocolError:
             self.rejected[topic] = self.rejected.get(topic, 0) + 1
             return
         if topic in self._planner_topics and message["step"] in self._late_planner:
-            # A planner answer that missed its real-time deadline: kept, with its lateness.
+            # A planner answer that missed its real-time deadline: kept, with its lateness
+            # (once: a repeat of it is counted like any other duplicate).
+            if (topic, message["step"]) in self._late_taken:
+                self.rejected[topic] = self.rejected.get(topic, 0) + 1
+                return
+            self._late_taken.add((topic, message["step"]))
             missed_at = self._late_planner[message["step"]]
             self.late_messages.append((topic, message, (work_started - missed_at) * 1e3))
             return

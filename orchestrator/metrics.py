@@ -24,6 +24,7 @@ heavy-tailed, and this separates what the geometry costs from what the fading ta
 from __future__ import annotations
 
 import math
+from array import array
 from collections import defaultdict
 from typing import Iterable
 
@@ -79,120 +80,198 @@ def motion_quality(scenario: Scenario, states: list[dict], cmds: list[dict]) -> 
     return reverse_m, slow_away_s
 
 
+class SummaryBuilder:
+    """The summary of a run, built as its messages come, in any order.
+
+    A run's messages are not kept: each one leaves a few numbers in per-step columns
+    (``array('d')``, 8 bytes each, about 150 bytes per step in all), so a 100,000-step run
+    needs ~15 MB here instead of the ~2 GB its messages would. The last world/state and
+    each service's last bus/stats are kept whole. ``summary()`` is what ``summarize`` of
+    the same messages gives.
+    """
+
+    COLUMNS = ("v", "omega", "intervened", "infeasible", "fallback", "tx_power", "rate_sent",
+               "violation", "los", "cnr_no_fading", "x", "y", "clearance", "buffer", "solve",
+               "solver_failed", "qp", "slack")
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        self.col = {name: array("d") for name in self.COLUMNS}
+        self.final: dict | None = None      # the world/state of the highest step
+        self.bus_stats: dict[str, dict] = {}   # service -> its bus/stats of the highest step
+        self.fallback_sources: dict[int, str] = {}
+
+    def _put(self, name: str, step: int, value: float) -> None:
+        column = self.col[name]
+        if len(column) <= step:
+            column.extend([math.nan] * (step + 1 - len(column)))
+        column[step] = value
+
+    def add(self, topic: str, m: dict) -> None:
+        k = m["step"]
+        if topic == p.WORLD_STATE:
+            r = m["robot"]
+            self._put("x", k, r["x_m"])
+            self._put("y", k, r["y_m"])
+            self._put("buffer", k, m["buffer_Mb"])
+            self._put("clearance", k, min((math.hypot(r["x_m"] - o["x_m"], r["y_m"] - o["y_m"])
+                                           for o in m["obstacles"]), default=math.inf))
+            if self.final is None or k >= self.final["step"]:
+                self.final = m
+        elif topic == p.SAFETY_COMMAND:
+            self._put("v", k, m["v_mps"])
+            self._put("omega", k, m["omega_radps"])
+            self._put("intervened", k, m["intervened"])
+            self._put("infeasible", k, not m["feasible"])
+            self._put("fallback", k, m["nominal_source"] != "planner")
+            if m["nominal_source"] != "planner":
+                self.fallback_sources[k] = m["nominal_source"]
+        elif topic == p.CHANNEL_TX:
+            self._put("tx_power", k, m["tx_power_W"])
+            self._put("rate_sent", k, m["rate_sent_Mbps"])
+            self._put("violation", k, m["power_violation"])
+        elif topic == p.CHANNEL_LINK:
+            self._put("los", k, m["los"])
+            self._put("cnr_no_fading", k, m["cnr_dB"] - m["fading_dB"])
+        elif topic == p.PLANNER_STATS:
+            self._put("solve", k, m["solve_ms"])
+        elif topic == p.PLANNER_COMMAND:
+            self._put("solver_failed", k, not m["solver_ok"])
+        elif topic == p.SAFETY_STATS:
+            self._put("qp", k, m["qp_ms"])
+        elif topic == p.ORCHESTRATOR_STATS:
+            self._put("slack", k, m["slack_ms"])
+        elif topic in _BUS_STATS:
+            service = _BUS_STATS[topic]
+            if service not in self.bus_stats or k >= self.bus_stats[service]["step"]:
+                self.bus_stats[service] = m
+
+    def _column(self, name: str, n: int | None = None) -> np.ndarray:
+        """A column as an array over steps 0..n-1 (all steps seen if n is None), NaN where
+        a step had no such message."""
+        values = np.frombuffer(self.col[name], dtype=float) if len(self.col[name]) else np.zeros(0)
+        if n is None:
+            return values.copy()
+        out = np.full(n, math.nan)
+        out[:min(n, len(values))] = values[:n]
+        return out
+
+    def summary(self) -> dict:
+        sc, final = self.scenario, self.final
+        if final is None:
+            raise ValueError("no world/state message: nothing to summarise")
+        K = final["step"]   # the applied steps are 0..K-1
+        dt = sc.dt_s
+        ch = sc.channel
+        v, omega = self._column("v", K), self._column("omega", K)
+        tx_power, rate_sent = self._column("tx_power", K), self._column("rate_sent", K)
+        los, cnr_no_fading = self._column("los", K), self._column("cnr_no_fading", K)
+        motion = motion_energy_J(list(v), list(omega), sc.robot, dt)
+        comm = comm_energy_J(list(tx_power), dt)
+        comm_expected = comm_energy_J([required_power_W(r, c, ch)
+                                       for r, c in zip(rate_sent, cnr_no_fading)], dt)
+        states = ~np.isnan(self._column("x"))   # steps that have a state
+        clearances = self._column("clearance")[states]
+        buffers = self._column("buffer")[states]
+
+        solve_all = self._column("solve")
+        qp_all = self._column("qp")
+        solve = [float(x) for x in solve_all if not math.isnan(x)]
+        qp = [float(x) for x in qp_all if not math.isnan(x)]
+        n = min(len(solve_all), len(qp_all))
+        compute = solve_all[:n] + qp_all[:n]
+        compute = compute[~np.isnan(compute)]
+
+        # Drain energy: expected channel at the final position, final LOS state.
+        r = final["robot"]
+        bs = sc.base_station.position
+        los_col = self._column("los")
+        los_final = bool(los_col[K]) if K < len(los_col) and not math.isnan(los_col[K]) else True
+        expected_cnr = cnr_dB(path_gain_dB(math.hypot(r["x_m"] - bs[0], r["y_m"] - bs[1]),
+                                           los_final, ch), 0.0, ch)
+        drain_time_s = final["buffer_Mb"] / ch.rate_max_Mbps if ch.rate_max_Mbps > 0 else math.inf
+        drain = required_power_W(ch.rate_max_Mbps, expected_cnr, ch) * drain_time_s
+
+        # How the robot moved: reverse distance, slow time away from start and goal.
+        sx, sy = sc.robot.start[:2]
+        gx, gy = sc.robot.goal
+        x, y = self._column("x", K), self._column("y", K)
+        away = (np.hypot(x - sx, y - sy) > NEAR_ENDPOINT_M) & (np.hypot(x - gx, y - gy) > NEAR_ENDPOINT_M)
+        reverse_m = float(sum(-vk * dt for vk in v if vk < 0.0))
+        slow_away_s = float(np.count_nonzero(away & (np.abs(v) < SLOW_SPEED_MPS))) * dt
+
+        rejected = {svc: dict(self.bus_stats[svc]["rejected_by_topic"])
+                    for svc in p.SERVICES if svc in self.bus_stats}
+        count = lambda name, n=K: int(np.nansum(self._column(name, n)))  # noqa: E731
+        return {
+            "scenario": sc.name,
+            "method": sc.planner.method,
+            "seed": sc.seed,
+            "power_policy": ch.power_policy,
+            "safety_enabled": sc.safety.enabled,
+            "psi_Mbps": sc.buffer.psi_Mbps,
+            "steps": K,
+            "duration_s": K * dt,
+            "reached_goal": at_goal(sc, final),
+            "motion_energy_J": motion,
+            "comm_energy_J": comm,
+            "total_energy_J": motion + comm,
+            "lost_Mb": final["lost_Mb"],
+            "sent_Mb": final["sent_Mb"],
+            "energy_per_delivered_Gb_J": ((motion + comm) / (final["sent_Mb"] / 1000.0)
+                                          if final["sent_Mb"] > 0 else None),
+            "comm_energy_expected_J": comm_expected,
+            "max_buffer_Mb": float(buffers.max()),
+            "min_buffer_Mb": float(buffers.min()),
+            "final_buffer_Mb": final["buffer_Mb"],
+            "drain_energy_J": drain,
+            "power_violations": count("violation"),
+            "max_tx_power_W": float(np.nanmax(tx_power)) if K else 0.0,
+            "nlos_steps": int(np.count_nonzero(los == 0.0)),
+            "nlos_tx_steps": int(np.count_nonzero((los == 0.0) & (rate_sent > 0))),
+            "reverse_m": reverse_m,
+            "slow_away_s": slow_away_s,
+            "min_clearance_m": float(clearances.min()),
+            "collisions": int(np.count_nonzero(clearances < sc.safety.r_safe_m)),
+            "cbf_interventions": count("intervened"),
+            "cbf_infeasible": count("infeasible"),
+            "planner_failures": count("solver_failed", None),
+            "fallback_commands": count("fallback"),
+            "solve_ms": _percentiles(solve),
+            "qp_ms": _percentiles(qp),
+            "cycle_ms": dt * 1e3,   # a step whose compute exceeds it misses the real-time cycle
+            "deadline_misses": int(np.count_nonzero(compute > dt * 1e3)),
+            "rejected_messages": rejected,
+        }
+
+    def realtime_summary(self, lateness_ms: list[float]) -> dict:
+        """Real-time mode: deadline misses are steps whose filter answered without the
+        planner (fallback) or after the deadline; lateness is measured when the late
+        answer arrives."""
+        fallbacks = sorted(self.fallback_sources)
+        slack_all = self._column("slack")
+        slack = slack_all[~np.isnan(slack_all)]
+        late_filter = [k for k, value in enumerate(slack_all) if value < 0]
+        return {
+            "realtime": True,
+            "deadline_misses": len(set(fallbacks) | set(late_filter)),
+            "fallback_steps": fallbacks,
+            "fallback_sources": {src: sum(1 for k in fallbacks if self.fallback_sources[k] == src)
+                                 for src in ("previous_plan", "brake")},
+            "lateness_ms": _percentiles(lateness_ms),
+            "slack_ms": {"min": float(slack.min()) if len(slack) else None,
+                         "median": float(np.median(slack)) if len(slack) else None},
+        }
+
+
+_BUS_STATS = {p.bus_stats(svc): svc for svc in p.SERVICES}
+
+
 def summarize(scenario: Scenario, messages: Iterable[tuple[str, dict]]) -> dict:
-    steps = group_by_step(messages)
-    states = [steps[k][p.WORLD_STATE] for k in sorted(steps) if p.WORLD_STATE in steps[k]]
-    if not states:
-        raise ValueError("no world/state message: nothing to summarise")
-    final = states[-1]
-    applied = [k for k in sorted(steps) if k < final["step"]]
-    dt = scenario.dt_s
-    r_safe = scenario.safety.r_safe_m
-
-    cmds = [steps[k][p.SAFETY_COMMAND] for k in applied]
-    txs = [steps[k][p.CHANNEL_TX] for k in applied]
-    links = [steps[k][p.CHANNEL_LINK] for k in applied]
-    motion = motion_energy_J([c["v_mps"] for c in cmds], [c["omega_radps"] for c in cmds],
-                             scenario.robot, dt)
-    comm = comm_energy_J([t["tx_power_W"] for t in txs], dt)
-    comm_expected = comm_energy_J(
-        [required_power_W(t["rate_sent_Mbps"], lk["cnr_dB"] - lk["fading_dB"], scenario.channel)
-         for t, lk in zip(txs, links)], dt)
-
-    clearances = []
-    for s in states:
-        r = s["robot"]
-        clearances.append(min((math.hypot(r["x_m"] - o["x_m"], r["y_m"] - o["y_m"])
-                               for o in s["obstacles"]), default=math.inf))
-    buffers = [s["buffer_Mb"] for s in states]
-
-    solve = [steps[k][p.PLANNER_STATS]["solve_ms"] for k in sorted(steps)
-             if p.PLANNER_STATS in steps[k]]
-    qp = [steps[k][p.SAFETY_STATS]["qp_ms"] for k in sorted(steps) if p.SAFETY_STATS in steps[k]]
-    compute = [steps[k][p.PLANNER_STATS]["solve_ms"] + steps[k][p.SAFETY_STATS]["qp_ms"]
-               for k in sorted(steps) if p.PLANNER_STATS in steps[k] and p.SAFETY_STATS in steps[k]]
-
-    # Drain energy: expected channel at the final position, final LOS state.
-    ch = scenario.channel
-    r = final["robot"]
-    bs = scenario.base_station.position
-    final_link = steps[final["step"]].get(p.CHANNEL_LINK)
-    los_final = final_link["los"] if final_link else True
-    expected_cnr = cnr_dB(path_gain_dB(math.hypot(r["x_m"] - bs[0], r["y_m"] - bs[1]),
-                                       los_final, ch), 0.0, ch)
-    drain_time_s = final["buffer_Mb"] / ch.rate_max_Mbps if ch.rate_max_Mbps > 0 else math.inf
-    drain = required_power_W(ch.rate_max_Mbps, expected_cnr, ch) * drain_time_s
-
-    reverse_m, slow_away_s = motion_quality(scenario, states, cmds)
-
-    last = steps[max(steps)]
-    rejected = {svc: dict(last[p.bus_stats(svc)]["rejected_by_topic"])
-                for svc in p.SERVICES if p.bus_stats(svc) in last}
-
-    return {
-        "scenario": scenario.name,
-        "method": scenario.planner.method,
-        "seed": scenario.seed,
-        "power_policy": ch.power_policy,
-        "safety_enabled": scenario.safety.enabled,
-        "psi_Mbps": scenario.buffer.psi_Mbps,
-        "steps": len(applied),
-        "duration_s": len(applied) * dt,
-        "reached_goal": at_goal(scenario, final),
-        "motion_energy_J": motion,
-        "comm_energy_J": comm,
-        "total_energy_J": motion + comm,
-        "lost_Mb": final["lost_Mb"],
-        "sent_Mb": final["sent_Mb"],
-        "energy_per_delivered_Gb_J": ((motion + comm) / (final["sent_Mb"] / 1000.0)
-                                      if final["sent_Mb"] > 0 else None),
-        "comm_energy_expected_J": comm_expected,
-        "max_buffer_Mb": max(buffers),
-        "min_buffer_Mb": min(buffers),
-        "final_buffer_Mb": final["buffer_Mb"],
-        "drain_energy_J": drain,
-        "power_violations": sum(1 for t in txs if t["power_violation"]),
-        "max_tx_power_W": max((t["tx_power_W"] for t in txs), default=0.0),
-        "nlos_steps": sum(1 for lk in links if not lk["los"]),
-        "nlos_tx_steps": sum(1 for lk, t in zip(links, txs) if not lk["los"] and t["rate_sent_Mbps"] > 0),
-        "reverse_m": reverse_m,
-        "slow_away_s": slow_away_s,
-        "min_clearance_m": min(clearances),
-        "collisions": sum(1 for c in clearances if c < r_safe),
-        "cbf_interventions": sum(1 for c in cmds if c["intervened"]),
-        "cbf_infeasible": sum(1 for c in cmds if not c["feasible"]),
-        "planner_failures": sum(1 for k in sorted(steps) if p.PLANNER_COMMAND in steps[k]
-                                and not steps[k][p.PLANNER_COMMAND]["solver_ok"]),
-        "fallback_commands": sum(1 for c in cmds if c["nominal_source"] != "planner"),
-        "solve_ms": _percentiles(solve),
-        "qp_ms": _percentiles(qp),
-        "cycle_ms": dt * 1e3,   # a step whose compute exceeds it misses the real-time cycle
-        "deadline_misses": sum(1 for c in compute if c > dt * 1e3),
-        "rejected_messages": rejected,
-    }
-
-
-def realtime_summary(messages, lateness_ms: list[float]) -> dict:
-    """Real-time mode: deadline misses are steps whose filter answered without the planner
-    (fallback) or after the deadline; lateness is measured when the late answer arrives."""
-    steps = group_by_step(messages)
-    fallbacks = [k for k in sorted(steps) if p.SAFETY_COMMAND in steps[k]
-                 and steps[k][p.SAFETY_COMMAND]["nominal_source"] != "planner"]
-    slack = [steps[k][p.ORCHESTRATOR_STATS]["slack_ms"] for k in sorted(steps)
-             if p.ORCHESTRATOR_STATS in steps[k]]
-    late_filter = [k for k in sorted(steps) if p.ORCHESTRATOR_STATS in steps[k]
-                   and steps[k][p.ORCHESTRATOR_STATS]["slack_ms"] < 0]
-    return {
-        "realtime": True,
-        "deadline_misses": len(set(fallbacks) | set(late_filter)),
-        "fallback_steps": fallbacks,
-        "fallback_sources": {src: sum(1 for k in fallbacks
-                                      if steps[k][p.SAFETY_COMMAND]["nominal_source"] == src)
-                             for src in ("previous_plan", "brake")},
-        "lateness_ms": _percentiles(lateness_ms),
-        "slack_ms": {"min": min(slack) if slack else None,
-                     "median": float(np.median(slack)) if slack else None},
-    }
+    builder = SummaryBuilder(scenario)
+    for topic, message in messages:
+        builder.add(topic, message)
+    return builder.summary()
 
 
 def format_summary(s: dict) -> str:

@@ -21,6 +21,14 @@ the newest accepted step minus one, or newer than it plus one) or a second messa
 (topic, step) it already holds. Refused messages are counted per topic and never reach
 the component; once every reaction of a step has fired, the scheduler publishes
 ``<service>/bus/stats`` with the counts so far and the wall-clock time its handlers took.
+
+Steps are applied in order: a reaction never fires for a step at or before one it has
+fired for, and a ``contiguous`` one (the world, whose state k needs state k-1) fires for
+step k only once it has fired for k-1 (its first step is 0). A message for a step the
+component has not reached is held, and used when the step comes; it is never applied
+ahead of time, whatever order messages arrive in (on the bus only the run's own processes
+get this far: services/protocol.py, "authenticity"). The others may skip a step whose
+input never came: a planner that was late catches up with the newest step.
 """
 
 from __future__ import annotations
@@ -52,6 +60,7 @@ class Reaction:
     handler: Handler | str   # in a class's contract: the name of the handler method
     deadline: str | None = None
     optional: tuple[str, ...] = ()
+    contiguous: bool = False   # step k only right after step k-1
 
 
 class Component:
@@ -88,8 +97,12 @@ class Scheduler:
         self.component = component
         self._inputs: dict[tuple[str, int], dict] = {}
         self._fired: set[tuple[str, int]] = set()
+        self._last_fired: dict[str, int] = {}   # reaction name -> the last step it fired for
         self._newest = -1
         self.rejected: Counter = Counter()
+        # Samples refused before they reached the scheduler (services/runtime.py Inbox: wrong
+        # key, too long, not authenticated), counted in the same statistics.
+        self.dropped: Counter = Counter()
         self.last_rejection = ""
         self._stats_topic = protocol.bus_stats(component.name)
         self._compute_ms: dict[int, float] = {}   # wall-clock of the handlers, per step
@@ -131,8 +144,22 @@ class Scheduler:
         return out
 
     def _try(self, reaction: Reaction, step: int, at_deadline: bool = False) -> list[tuple[str, dict]]:
+        out = self._fire(reaction, step, at_deadline)
+        # Inputs of the next step that came early were held: that step may be ready now.
+        while out and (reaction.name, step + 1) not in self._fired:
+            step += 1
+            more = self._fire(reaction, step)
+            if not more:
+                break
+            out.extend(more)
+        return out
+
+    def _fire(self, reaction: Reaction, step: int, at_deadline: bool = False) -> list[tuple[str, dict]]:
         if step < 0 or (reaction.name, step) in self._fired:
             return []
+        last = self._last_fired.get(reaction.name, -1)
+        if step <= last or (reaction.contiguous and step != last + 1):
+            return []   # never back in time; a contiguous one holds it until step - 1 has fired
         inputs = {}
         t_s = None
         for topic, offset in reaction.inputs:
@@ -149,13 +176,14 @@ class Scheduler:
         if t_s is None:
             return []
         self._fired.add((reaction.name, step))
+        self._last_fired[reaction.name] = step
         started = time.perf_counter()
         bodies = reaction.handler(step, inputs)
         self._compute_ms[step] = self._compute_ms.get(step, 0.0) + (time.perf_counter() - started) * 1e3
         out = [(topic, protocol.make(topic, step, t_s, bodies[topic])) for topic in reaction.outputs]
         if all((r.name, step) in self._fired for r in self.component.reactions):
             # Inputs a component corrected before use (the world's clamps) count as refused.
-            refused = self.rejected + getattr(self.component, "corrected", Counter())
+            refused = self.rejected + self.dropped + getattr(self.component, "corrected", Counter())
             out.append((self._stats_topic, protocol.make(self._stats_topic, step, t_s, {
                 "compute_ms": self._compute_ms.pop(step, 0.0),
                 "rejected_total": sum(refused.values()),

@@ -20,8 +20,11 @@ One step k of the lockstep cycle, in order (docs/protocol.md):
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import re
+import secrets
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +49,12 @@ PLANNER_STATS = "planner/stats"
 SAFETY_COMMAND = "safety/command"
 SAFETY_STATS = "safety/stats"
 CHANNEL_TX = "channel/tx"
+
+
+def ready(service: str) -> str:
+    """A service's announcement that it is subscribed and serving (authenticated, unlike a
+    liveliness token, which any session can declare)."""
+    return f"{service}/ready"
 
 
 def bus_stats(service: str) -> str:
@@ -113,6 +122,14 @@ def topic_of(run_id: str, keyexpr: str) -> str:
     return keyexpr[len(prefix):]
 
 
+def known_topic(run_id: str, keyexpr: str) -> str:
+    """The topic of a key, for counting what was refused: a run's topic, or "other key"
+    (so that a stranger's made-up keys cannot grow a receiver's counters)."""
+    prefix = f"{ROOT}/{run_id}/"
+    topic = keyexpr[len(prefix):] if keyexpr.startswith(prefix) else ""
+    return topic if topic in SCHEMAS else "other key"
+
+
 def is_stats(topic: str) -> bool:
     return topic.endswith("/stats")
 
@@ -163,6 +180,10 @@ COORD_LIMIT_M = 1e6            # |x|, |y| of every position on the wire
 SPEED_LIMIT_MPS = 100.0        # |v| of the robot and every obstacle velocity component
 ANGLE_LIMIT_RAD = 1e6          # |theta| of the robot (not wrapped: the planner needs it continuous)
 RATE_LIMIT_MBPS = 1e7
+#: A transmit power on the wire: a mmWave radio has watts; the NLOS deep-fade tail of the
+#: report policy reaches ~1e7 W (what it would take, not what is possible). Past this a
+#: value is not a figure but an overflow; tx_body clamps to it.
+POWER_LIMIT_W = 1e15
 MAX_OBSTACLES = 1000           # obstacles in one world/state message
 #: A wall-clock figure of one step (solve, QP, compute, cycle): past ~2.8 h it is not a
 #: measurement, and a larger value would overflow what the orchestrator derives from it.
@@ -211,8 +232,9 @@ SCHEMAS: dict[str, dict] = {
     **{bus_stats(svc): {"compute_ms": WALL_MS, "rejected_total": Int(0, 2**62),
                         "rejected_by_topic": List(Tuple((Str(), Int(0, 2**62))), max_len=100)}
        for svc in SERVICES},
-    CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0),
-                 "power_violation": Bool(), "rate_max_power_Mbps": Num(0.0)},
+    **{ready(svc): {"service": Str(), "pid": Int(0, 2**31)} for svc in SERVICES},
+    CHANNEL_TX: {"rate_cmd_Mbps": RATE, "rate_sent_Mbps": RATE, "tx_power_W": Num(0.0, POWER_LIMIT_W),
+                 "power_violation": Bool(), "rate_max_power_Mbps": RATE},
 }
 
 HEADER = {"v": Int(0, 2**31), "step": Int(0, 10**9), "t_s": Num(0.0, 1e9)}
@@ -305,6 +327,7 @@ def encode(message: dict) -> bytes:
 
 
 def decode(topic: str, payload: bytes) -> dict:
+    check_size(topic, len(payload))
     try:
         message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
@@ -316,6 +339,121 @@ def decode(topic: str, payload: bytes) -> dict:
 
 
 ENCODING = "application/msgpack"
+
+
+# ----------------------------------------------------------------------------- sizes
+# msgpack's largest encoding of each kind of value: a float64 or int64 is 9 bytes, a str
+# header 5 (a character at most 4 bytes of UTF-8), an array or map header 5.
+
+def _max_size(spec) -> int:
+    if isinstance(spec, (Num, Int)):
+        return 9
+    if isinstance(spec, Bool):
+        return 1
+    if isinstance(spec, Str):
+        return 5 + 4 * spec.max_len
+    if isinstance(spec, Obj):
+        return _max_fields_size(spec.fields)
+    if isinstance(spec, List):
+        return 5 + spec.max_len * _max_size(spec.item)
+    if isinstance(spec, Tuple):
+        return 5 + sum(_max_size(s) for s in spec.items)
+    raise TypeError(f"unknown spec {spec!r}")  # pragma: no cover - a schema bug
+
+
+def _max_fields_size(fields: dict) -> int:
+    return 5 + sum(5 + len(name.encode()) + _max_size(spec) for name, spec in fields.items())
+
+
+#: The largest payload a valid message of each topic can have, derived from its schema. A
+#: receiver refuses anything longer before it parses a byte of it (a stranger's 8 MB payload
+#: costs a length comparison).
+MAX_PAYLOAD_BYTES: dict[str, int] = {topic: _max_fields_size({**HEADER, **fields})
+                                     for topic, fields in SCHEMAS.items()}
+
+
+def check_size(topic: str, size: int) -> None:
+    limit = MAX_PAYLOAD_BYTES.get(topic)
+    if limit is None:
+        raise ProtocolError(f"unknown topic {topic!r}")
+    if size > limit:
+        raise ProtocolError(f"{topic}: payload of {size} bytes, more than the {limit} a valid "
+                            "message can have")
+
+
+# ----------------------------------------------------------------------------- authenticity
+# Any local process can reach a loopback port and publish on a run's keys. Each run has a
+# secret that only its own processes hold (the orchestrator hands it to the services it
+# starts through their stdin, never argv or a key; a hand-started service reads a file only
+# its user can read), and every message carries, as its Zenoh attachment, a MAC over its
+# key and its payload (which holds the step). A receiver drops a message whose tag is
+# missing or wrong before decoding it. Keyed BLAKE2b (hashlib) is the MAC: in the standard
+# library, and faster than HMAC-SHA256 on short messages (benchmarks/auth_cost.py).
+
+SECRET_BYTES = 32
+TAG_BYTES = 16
+
+
+def new_secret() -> bytes:
+    return secrets.token_bytes(SECRET_BYTES)
+
+
+def secret_text(secret: bytes) -> str:
+    """How a secret travels through a pipe or a file: hex, one line."""
+    return secret.hex() + "\n"
+
+
+def secret_of_text(text: str, where: str) -> bytes:
+    try:
+        secret = bytes.fromhex(text.strip())
+    except ValueError:
+        secret = b""
+    if len(secret) != SECRET_BYTES:
+        raise ProtocolError(f"{where}: expected a run secret of {2 * SECRET_BYTES} hex digits")
+    return secret
+
+
+def seal(secret: bytes, keyexpr: str, payload: bytes) -> bytes:
+    """The tag of one message: BLAKE2b keyed with the run's secret over the key (length-
+    prefixed, so key and payload cannot be re-split) and the payload."""
+    key_bytes = keyexpr.encode()
+    mac = hashlib.blake2b(key=secret, digest_size=TAG_BYTES)
+    mac.update(len(key_bytes).to_bytes(2, "big"))
+    mac.update(key_bytes)
+    mac.update(payload)
+    return mac.digest()
+
+
+def check_seal(secret: bytes, keyexpr: str, payload: bytes, tag: bytes | None) -> None:
+    """Raise ProtocolError unless ``tag`` is this run's tag of (key, payload)."""
+    if tag is None:
+        raise ProtocolError(f"{keyexpr}: no authentication tag")
+    if not hmac.compare_digest(seal(secret, keyexpr, payload), tag):
+        raise ProtocolError(f"{keyexpr}: authentication tag does not match (not from this run)")
+
+
+class Gate:
+    """What a receiver does with a sample before anything else, on the transport's thread:
+    the key must be one of the run's topics, the payload no longer than that topic's
+    largest valid message, and the tag this run's. ``admit`` returns (topic, payload) or
+    raises ProtocolError; decoding and validation come after (``decode``)."""
+
+    def __init__(self, run_id: str, secret: bytes):
+        self.run_id = check_run_id(run_id)
+        self.secret = secret
+        self._prefix = f"{ROOT}/{run_id}/"
+
+    def admit(self, keyexpr: str, payload, tag: bytes | None) -> tuple[str, bytes]:
+        if not keyexpr.startswith(self._prefix):
+            raise ProtocolError(f"key {keyexpr!r} is not in run {self.run_id!r}")
+        topic = keyexpr[len(self._prefix):]
+        check_size(topic, len(payload))
+        data = payload if isinstance(payload, bytes) else payload.to_bytes()
+        check_seal(self.secret, keyexpr, data, tag)
+        return topic, data
+
+    def tag(self, topic: str, payload: bytes) -> bytes:
+        return seal(self.secret, key(self.run_id, topic), payload)
 
 
 # ----------------------------------------------------------------------------- bodies <-> types
@@ -366,9 +504,11 @@ def link_of(body: dict) -> Link:
 
 
 def tx_body(tx: Transmission) -> dict:
+    # Clamped to the wire's limits, so that no channel state can make an invalid message
+    # (an overflow in a deep fade is recorded as the limit, and is a power violation anyway).
     return {"rate_cmd_Mbps": tx.rate_cmd_Mbps, "rate_sent_Mbps": tx.rate_sent_Mbps,
-            "tx_power_W": tx.tx_power_W, "power_violation": tx.power_violation,
-            "rate_max_power_Mbps": tx.rate_max_power_Mbps}
+            "tx_power_W": min(tx.tx_power_W, POWER_LIMIT_W), "power_violation": tx.power_violation,
+            "rate_max_power_Mbps": min(tx.rate_max_power_Mbps, RATE_LIMIT_MBPS)}
 
 
 def tx_of(body: dict) -> Transmission:

@@ -5,13 +5,16 @@
 1. Open a Zenoh session in client mode, connected to the orchestrator's endpoint (the
    orchestrator's session is the router; no separately installed router, multicast
    scouting off, nothing listens on other interfaces).
-2. Ask the orchestrator for the run's resolved scenario (a query on the config key),
-   build the component (the planner builds its NLP here, before the run starts).
-3. Subscribe to the component's input topics, then declare a liveliness token: the
-   orchestrator starts the run once every service's token is there.
-4. Serve: every sample is decoded and validated (services/protocol.py) on the main
-   thread; rejected ones are counted and never applied; ready reactions fire and their
-   outputs are published. Ends on the orchestrator's shutdown message, SIGTERM or SIGINT,
+2. Ask the orchestrator for the run's resolved scenario (a query on the config key; the
+   reply must carry the run's tag), build the component (the planner builds its NLP here,
+   before the run starts).
+3. Subscribe to the component's input topics, declare a liveliness token (how the
+   orchestrator notices that the process is gone) and publish ``<name>/ready``: the
+   orchestrator starts the run once every service's authenticated ready message is there.
+4. Serve: every sample passes the run's gate on Zenoh's thread (key, size, tag: Inbox),
+   then is decoded and validated (services/protocol.py) on the main thread; rejected ones
+   are counted and never applied; ready reactions fire and their outputs are published,
+   each with its tag. Ends on the orchestrator's shutdown message, SIGTERM or SIGINT,
    when the orchestrator's liveliness token goes or its process is gone, or when a started
    run stays silent for liveness_timeout_s (a frozen or cut-off orchestrator).
 """
@@ -23,7 +26,10 @@ import os
 import queue
 import signal
 import sys
+import threading
 import time
+from collections import Counter
+from pathlib import Path
 
 import msgpack
 import zenoh
@@ -34,6 +40,7 @@ from services.registry import build_component
 from services.settings import OrchestratorSettings, Scenario
 
 _STOP = "__stop__"
+TOKEN_GONE = "__token_gone__"   # an orchestrator token was withdrawn: check whether it is gone
 
 
 def zenoh_config(mode: str, listen: list[str] | None = None,
@@ -70,54 +77,170 @@ def liveness_timeout_s(scenario: Scenario) -> float:
     return 2.0 * scenario.orchestrator.step_timeout_s + 5.0
 
 
-def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> Scenario:
+def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> Scenario:
+    """The run's resolved scenario, from the orchestrator's queryable. A reply must carry
+    the run's tag: a stranger's queryable on the same key cannot hand us its scenario."""
+    config_key = p.config_key(gate.run_id)
     deadline = time.monotonic() + timeout_s
+    refused = 0
     while time.monotonic() < deadline:
-        for reply in session.get(p.config_key(run_id), timeout=1.0):
-            if reply.ok is not None:
-                return Scenario.from_dict(msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False))
+        for reply in session.get(config_key, timeout=1.0):
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            tag = reply.ok.attachment.to_bytes() if reply.ok.attachment is not None else None
+            try:
+                p.check_seal(gate.secret, config_key, payload, tag)
+            except p.ProtocolError:
+                refused += 1
+                continue
+            return Scenario.from_dict(msgpack.unpackb(payload, raw=False))
         time.sleep(0.05)
-    raise TimeoutError(f"no scenario from the orchestrator on {p.config_key(run_id)} "
-                       f"within {timeout_s:.0f} s")
+    raise TimeoutError(f"no scenario from the orchestrator on {config_key} within "
+                       f"{timeout_s:.0f} s" + (f" ({refused} unauthenticated replies refused: is "
+                                               "this the run's secret?)" if refused else ""))
+
+
+class Inbox:
+    """Samples handed from Zenoh's threads to the main thread, through the run's gate.
+
+    ``put`` runs in the transport's callback: a sample that is not for one of the run's
+    topics, longer than its topic allows or without this run's tag is counted and dropped
+    there, before it is copied or queued, so a stranger's flood costs a length check and a
+    MAC each and cannot grow the queue. The queue is bounded as a last line (the run's own
+    processes send a handful of messages per step); what does not fit is counted too.
+    """
+
+    MAX_QUEUED = 1000
+
+    def __init__(self, gate: p.Gate, topics: set[str]):
+        self.gate = gate
+        self.topics = topics
+        self.queue: queue.Queue = queue.Queue(maxsize=self.MAX_QUEUED)
+        self._lock = threading.Lock()
+        self.dropped: Counter = Counter()   # topic (or "unknown key") -> count
+        self.last_drop = ""
+        self._pending_events: set[str] = set()
+
+    def put(self, sample: zenoh.Sample) -> None:
+        keyexpr = str(sample.key_expr)
+        tag = sample.attachment.to_bytes() if sample.attachment is not None else None
+        try:
+            topic, payload = self.gate.admit(keyexpr, sample.payload, tag)
+            if topic not in self.topics:
+                raise p.ProtocolError(f"{topic}: not read here")
+            self.queue.put_nowait((topic, payload))
+        except (p.ProtocolError, queue.Full) as exc:
+            topic = p.known_topic(self.gate.run_id, keyexpr)
+            with self._lock:
+                self.dropped[topic] += 1
+                self.last_drop = f"{topic}: {exc or 'queue full'}"
+
+    def notify(self, event: str, detail: bytes = b"", once: bool = False) -> None:
+        """Queue one of the receiver's own events (a signal, a withdrawn token), past the
+        bound. A ``once`` event is queued once until ``handled(event)``: a stranger can
+        declare and withdraw tokens as fast as it likes, and each costs one check at most."""
+        if once:
+            with self._lock:
+                if event in self._pending_events:
+                    return
+                self._pending_events.add(event)
+        with self.queue.mutex:
+            self.queue.queue.append((event, detail))
+            self.queue.not_empty.notify()
+
+    def handled(self, event: str) -> None:
+        with self._lock:
+            self._pending_events.discard(event)
+
+    def counts(self) -> Counter:
+        with self._lock:
+            return Counter(self.dropped)
+
+
+def read_secret(secret_file: str | None, from_stdin: bool) -> bytes:
+    """The run's secret: from stdin (how the orchestrator hands it to the services it
+    starts) or from a file (a hand-started service; the file must not be readable by
+    other users)."""
+    if from_stdin:
+        return p.secret_of_text(sys.stdin.readline(), "stdin")
+    if secret_file is None:
+        raise p.ProtocolError("the run's secret is needed: --secret-file FILE (written by "
+                              "`cosim run --external-services`) or --secret-stdin")
+    path = Path(secret_file)
+    try:
+        mode = path.stat().st_mode
+        text = path.read_text()
+    except OSError as exc:
+        raise p.ProtocolError(f"--secret-file {secret_file}: {exc.strerror}") from None
+    if mode & 0o077:
+        raise p.ProtocolError(f"--secret-file {secret_file}: readable by other users "
+                              f"(mode {mode & 0o777:o}); chmod 600 it")
+    return p.secret_of_text(text, f"--secret-file {secret_file}")
+
+
+def write_secret_file(path: str | Path) -> bytes:
+    """A new run secret in a new file only its owner can read (refuses to overwrite)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    secret = p.new_secret()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(p.secret_text(secret))
+    return secret
+
+
+def orchestrator_present(session: zenoh.Session, run_id: str) -> bool:
+    """Whether any orchestrator token of the run is still declared. A DELETE alone is not
+    proof: a stranger can declare a token on the key and withdraw it."""
+    try:
+        return any(r.ok is not None
+                   for r in session.liveliness().get(p.liveliness_key(run_id, "orchestrator"),
+                                                     timeout=1.0))
+    except Exception:  # noqa: BLE001 - no answer is no orchestrator
+        return False
 
 
 def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float,
-          parent_pid: int | None = None, config_file: str | None = None) -> int:
-    inbox: queue.Queue = queue.Queue()
-
-    def stop(_signum, _frame):
-        inbox.put((_STOP, b"signal"))
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-
+          secret: bytes, parent_pid: int | None = None, config_file: str | None = None) -> int:
+    gate = p.Gate(run_id, secret)
     session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
                                       config_file=config_file))
     try:
-        scenario = fetch_scenario(session, run_id, startup_timeout_s)
+        scenario = fetch_scenario(session, gate, startup_timeout_s)
         component = build_component(name, scenario)
         scheduler = Scheduler(component)
-        subscribers = [
-            session.declare_subscriber(p.key(run_id, topic),
-                                       lambda s, topic=topic: inbox.put((topic, s.payload.to_bytes())))
-            for topic in sorted(component.reads)]
-        subscribers.append(session.declare_subscriber(
-            p.key(run_id, p.SHUTDOWN), lambda s: inbox.put((p.SHUTDOWN, s.payload.to_bytes()))))
+        inbox = Inbox(gate, set(component.reads) | {p.SHUTDOWN})
+
+        def stop(_signum, _frame):
+            inbox.notify(_STOP, b"signal")
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+        subscribers = [session.declare_subscriber(p.key(run_id, topic), inbox.put)
+                       for topic in sorted(inbox.topics)]
         encoding = zenoh.Encoding(p.ENCODING)
         publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
-                      for topic in component.writes}
+                      for topic in (*component.writes, p.ready(name))}
+
+        def publish(topic: str, message: dict) -> None:
+            payload = p.encode(message)
+            publishers[topic].put(payload, attachment=gate.tag(topic, payload))
+
         # Leave when the orchestrator is gone (killed, or its host lost): its liveliness
         # token disappears, and nobody else will ever tick this run again.
         watch = session.liveliness().declare_subscriber(
             p.liveliness_key(run_id, "orchestrator"),
-            lambda s: inbox.put((_STOP, b"orchestrator gone"))
+            lambda s: inbox.notify(TOKEN_GONE, once=True)
             if s.kind == zenoh.SampleKind.DELETE else None)
         token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
+        # Subscribed: say so, authenticated (the orchestrator starts on these, not on tokens).
+        publish(p.ready(name), p.make(p.ready(name), 0, 0.0, {"service": name, "pid": os.getpid()}))
         silence_s = liveness_timeout_s(scenario)
         last_input: float | None = None   # when the last accepted input arrived (run started)
         while True:
             try:
-                topic, payload = inbox.get(timeout=0.5)
+                topic, payload = inbox.queue.get(timeout=0.5)
             except queue.Empty:
                 # Started by an orchestrator that has died (SIGKILL): we were re-parented.
                 if parent_pid is not None and os.getppid() != parent_pid:
@@ -130,24 +253,34 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
                           "unreachable); leaving", file=sys.stderr)
                     break
                 continue
+            if topic == TOKEN_GONE:
+                inbox.handled(TOKEN_GONE)
+                if orchestrator_present(session, run_id):
+                    scheduler.reject("alive/orchestrator", "a token withdrawn; the orchestrator's is there")
+                    continue
+                print(f"{name}: the orchestrator's liveliness token is gone; leaving", file=sys.stderr)
+                break
             if topic == _STOP:
                 break
             if topic == p.SHUTDOWN:
-                # Only a well-formed shutdown ends the service; junk on the key is counted.
+                # Only a well-formed, authenticated shutdown ends the service.
                 try:
                     p.decode(p.SHUTDOWN, payload)
                     break
                 except p.ProtocolError as exc:
                     scheduler.reject(p.SHUTDOWN, str(exc))
                     continue
+            scheduler.dropped = inbox.counts()
             rejected_before = sum(scheduler.rejected.values())
             for out_topic, out_message in scheduler.offer_bytes(topic, payload):
-                publishers[out_topic].put(p.encode(out_message))
+                publish(out_topic, out_message)
             if sum(scheduler.rejected.values()) == rejected_before:   # a stranger's junk is no sign of life
                 last_input = time.monotonic()
-        if scheduler.rejected:
-            print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)} "
-                  f"(last: {scheduler.last_rejection})", file=sys.stderr)
+        dropped = inbox.counts()
+        if scheduler.rejected or dropped:
+            print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)}, dropped "
+                  f"at the gate: {dict(dropped)} (last: {scheduler.last_rejection or inbox.last_drop})",
+                  file=sys.stderr)
         token.undeclare()
         watch.undeclare()
         for sub in subscribers:
@@ -176,13 +309,22 @@ def main(name: str, argv: list[str] | None = None) -> int:
                              f"{default_wait:g}, orchestrator.startup_timeout_s)")
     parser.add_argument("--parent-pid", type=int, default=None,
                         help="leave when this process (the orchestrator that started us) is gone")
+    secret = parser.add_mutually_exclusive_group()
+    secret.add_argument("--secret-file", metavar="FILE",
+                        help="the run's secret (hex, one line; mode 600), as written by "
+                             "`cosim run --external-services --secret-file FILE`: every message "
+                             "of the run is authenticated with it")
+    secret.add_argument("--secret-stdin", action="store_true",
+                        help="read the run's secret from the first line of stdin (how "
+                             "`cosim run` starts its services)")
     args = parser.parse_args(argv)
     try:
         p.check_run_id(args.run_id)
         if not args.endpoint and not args.zenoh_config:
             parser.error("--endpoint is required without --zenoh-config")
-        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s, args.parent_pid,
-                     args.zenoh_config)
+        run_secret = read_secret(args.secret_file, args.secret_stdin)
+        return serve(name, args.run_id, args.endpoint, args.startup_timeout_s, run_secret,
+                     args.parent_pid, args.zenoh_config)
     except (TimeoutError, p.ProtocolError) as exc:
         print(f"cosim service {name}: {exc}", file=sys.stderr)
         return 1

@@ -39,3 +39,22 @@ def wait_for_trace(trace: Path, proc: subprocess.Popen, min_bytes: int = 20_000,
         assert proc.poll() is None, f"the run ended first (exit code {proc.returncode})"
         assert time.monotonic() < deadline, f"{trace} did not grow to {min_bytes} bytes"
         time.sleep(0.05)
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident memory of a process (VmRSS from /proc), MB."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def endless_scenario(folder: Path, steps: int):
+    """The short test layout with the robot limited to 0.01 m/s: a run of exactly ``steps``
+    steps (it cannot reach the goal), for memory over run length."""
+    from orchestrator.scenario import load_scenario
+    from tests.conftest import SHORT_TOML
+    path = folder / "long.toml"
+    path.write_text(SHORT_TOML.format(seed=1, method="proposed", duration=steps * 0.1))
+    return load_scenario(path, [("robot.v_max_mps", 0.01), ("robot.v_min_mps", -0.01)])[0]

@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 import zenoh
 
@@ -27,7 +28,7 @@ from orchestrator.scenario import load_scenario
 from services import dataflow, threads
 from services import protocol as p
 from services.registry import build_component
-from services.runtime import zenoh_config
+from services.runtime import write_secret_file, zenoh_config
 from tests.helpers import REPO
 from tests.helpers import deterministic_messages
 
@@ -195,7 +196,7 @@ def test_shipped_configs_parse_and_the_acl_follows_the_protocol(scenario1):
         reads = component.reads | {p.SHUTDOWN}
         writes = {t for t, producer in dataflow.cycle().producer.items() if producer == name}
         assert set(component.writes) == writes, name
-        expected = ({("ingress", "put", topic_key(t)) for t in writes}
+        expected = ({("ingress", "put", topic_key(t)) for t in writes | {p.ready(name)}}
                     | {("ingress", "declare_subscriber", topic_key(t)) for t in reads}
                     | {("egress", "put", topic_key(t)) for t in reads}
                     # who subscribes to what, e.g. the orchestrator to the whole run
@@ -227,6 +228,8 @@ def test_make_certs_refuses_a_directory_git_would_commit(tmp_path):
 # ----------------------------------------------------------------------------- 2. a full run
 
 def test_full_run_over_tls_with_the_acl(short_scenario_file, tmp_path, no_leftover_processes):
+    """A whole mission over TLS with the ACL, with a second client holding the world's
+    certificate publishing forged states all along: refused (no tag), counted, no effect."""
     certs = make_certs(tmp_path / "certs", "localhost", "127.0.0.1")
     port = free_port()
     orchestrator_file = write_config(router_config(certs, port), tmp_path / "orchestrator.json5")
@@ -236,6 +239,8 @@ def test_full_run_over_tls_with_the_acl(short_scenario_file, tmp_path, no_leftov
     run_id = "tls-acl"
     logs = tmp_path / "logs"
     logs.mkdir()
+    secret_file = tmp_path / "run.secret"
+    write_secret_file(secret_file)
     services = []
     try:
         # Started first, as by hand on their hosts: they wait for the router (connect retry).
@@ -244,13 +249,58 @@ def test_full_run_over_tls_with_the_acl(short_scenario_file, tmp_path, no_leftov
             with open(logs / f"{name}.log", "wb") as log:
                 services.append(subprocess.Popen(
                     [sys.executable, "-m", "cosim.cli", "service", name, "--run-id", run_id,
-                     "--zenoh-config", str(config_file), "--startup-timeout-s", "40"],
+                     "--zenoh-config", str(config_file), "--startup-timeout-s", "40",
+                 "--secret-file", str(secret_file)],
                     cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     env=_service_env()))
-        result = Lockstep(scenario, "", tmp_path / "run", run_id=run_id, spawn_services=False,
-                          zenoh_config_file=str(orchestrator_file)).run()
+        # A second process with the world's certificate (a copied key): the ACL lets it
+        # publish on the world's keys, the run's secret does not. It sends well-formed
+        # states from the moment the run starts, for the current and the next steps.
+        stop, sent = threading.Event(), []
+        impostor_config = client_config(certs, port, "world")
+
+        def impostor():
+            session = zenoh.open(impostor_config)
+            try:
+                while not stop.is_set() and len(sent) < 5000:
+                    for step in range(12):
+                        forged = {"v": 1, "step": step, "t_s": step * 0.1,
+                                  "robot": {"x_m": 9.0, "y_m": 1.0, "theta_rad": 0.0},
+                                  "buffer_Mb": 0.0, "lost_Mb": 0.0, "sent_Mb": 0.0,
+                                  "last_command": {"v_mps": 0.0, "omega_radps": 0.0, "rate_Mbps": 0.0},
+                                  "obstacles": []}
+                        session.put(p.key(run_id, p.WORLD_STATE), msgpack.packb(forged),
+                                    attachment=os.urandom(16))
+                        sent.append(step)
+                    time.sleep(0.005)
+            finally:
+                session.close()
+
+        impostors = []
+
+        def start_impostor(step, _produced):
+            if step == 0:
+                impostors.append(threading.Thread(target=impostor))
+                impostors[0].start()
+
+        try:
+            result = Lockstep(scenario, "", tmp_path / "run", run_id=run_id, spawn_services=False,
+                              zenoh_config_file=str(orchestrator_file), secret_file=secret_file,
+                              progress=start_impostor).run()
+        finally:
+            stop.set()
+            for thread in impostors:
+                thread.join(timeout=30)
         assert result.summary["status"] == "ok" and result.summary["steps"] == 10
-        assert result.summary["rejected_messages"]["orchestrator"] == {}
+        assert sent and result.summary["rejected_messages"]["orchestrator"][p.WORLD_STATE] > 0
+        assert all(result.summary["rejected_messages"][name].get(p.WORLD_STATE, 0) > 0
+                   for name in ("channel", "planner", "safety"))
+        # Exactly what the same scenario gives without the transport (and without him).
+        from orchestrator.inprocess import run_inprocess
+        inproc = [(t, m) for t, m in run_inprocess(scenario).messages if not p.is_stats(t)]
+        recorded = [(p.topic_of(run_id, k), m) for k, _t, m in read_messages(result.trace_path)
+                    if not p.is_stats(p.topic_of(run_id, k))]
+        assert json.loads(json.dumps(recorded)) == json.loads(json.dumps(inproc))
         assert {m["step"] for _, _, m in read_messages(result.trace_path)} == set(range(11))
         for name, proc in zip(p.SERVICES, services):   # they leave on the shutdown message
             assert proc.wait(timeout=15) == 0, (logs / f"{name}.log").read_text()
@@ -458,6 +508,8 @@ def test_services_and_orchestrator_through_a_standalone_router(short_scenario_fi
                                 [("orchestrator.startup_timeout_s", 40.0),
                                  ("orchestrator.step_timeout_s", 10.0)])
     run_id = "via-zenohd"
+    secret_file = tmp_path / "run.secret"
+    write_secret_file(secret_file)
     router = zenoh.open(zenohd)
     services = []
     try:
@@ -465,11 +517,12 @@ def test_services_and_orchestrator_through_a_standalone_router(short_scenario_fi
             config_file = write_config(client_config(certs, port, name), tmp_path / f"{name}.json5")
             services.append(subprocess.Popen(
                 [sys.executable, "-m", "cosim.cli", "service", name, "--run-id", run_id,
-                 "--zenoh-config", str(config_file), "--startup-timeout-s", "40"],
+                 "--zenoh-config", str(config_file), "--startup-timeout-s", "40",
+                 "--secret-file", str(secret_file)],
                 cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL, env=_service_env()))
         result = Lockstep(scenario, "", tmp_path / "run", run_id=run_id, spawn_services=False,
-                          zenoh_config_file=str(orchestrator_file)).run()
+                          zenoh_config_file=str(orchestrator_file), secret_file=secret_file).run()
         assert result.summary["status"] == "ok" and result.summary["steps"] == 5
         assert [proc.wait(timeout=15) for proc in services] == [0] * len(services)
     finally:

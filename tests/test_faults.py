@@ -306,9 +306,29 @@ def _junk_shutdowns(endpoint: str, run_id: str, stop: threading.Event, sent: lis
 def test_junk_on_the_shutdown_key_does_not_end_the_services(short_scenario_file, tmp_path,
                                                             no_leftover_processes):
     """One byte on orchestrator/shutdown once made every service exit (issue 15); now only
-    a well-formed shutdown does. (A well-formed one from a stranger still would:
-    authenticity is not done.)"""
+    a well-formed shutdown with the run's tag does (a stranger's well-formed one:
+    tests/test_hostile_bus.py)."""
     clean, attacked, sent = _clean_and_attacked(short_scenario_file(duration=2.0), tmp_path,
                                                 "shut", _junk_shutdowns)
     assert sent
     assert _non_stats(clean.trace_path, "shut") == _non_stats(attacked.trace_path, "shut")
+
+
+def test_a_service_frozen_past_the_zenoh_lease_is_a_timeout_not_a_death(short_scenario_file, tmp_path,
+                                                                       no_leftover_processes):
+    """A frozen (SIGSTOP) service keeps its process; its liveliness token goes when the
+    link's lease expires (~11 s). It was reported as "died" then (issue 15); it is the
+    timeout it is, named at step_timeout_s."""
+    scenario, _ = load_scenario(short_scenario_file(duration=5.0),
+                                [("orchestrator.step_timeout_s", 14.0), ("orchestrator.step_warn_s", 5.0)])
+    run = None
+
+    def freeze(step, _produced):
+        if step == 3:
+            os.kill(run.procs["planner"].pid, signal.SIGSTOP)
+
+    run = Lockstep(scenario, "", tmp_path / "frozen", progress=freeze)
+    with pytest.raises(RunError, match="'planner' did not answer step 4") as err:
+        run.run()
+    assert err.value.kind == "timeout" and err.value.service == "planner"
+    assert all(proc.poll() is not None for proc in run.procs.values())

@@ -133,18 +133,22 @@ def test_a_service_that_stops_answering_ends_the_run_naming_it(short_scenario_fi
 
 
 def test_services_started_by_hand(short_scenario_file, tmp_path, no_leftover_processes):
-    """`cosim service NAME --run-id ID --endpoint ...` started by hand joins a run."""
+    """`cosim service NAME --run-id ID --endpoint ... --secret-file F` started by hand joins a run."""
     from orchestrator.lockstep import free_port
+    from services.runtime import write_secret_file
     scenario, _ = load_scenario(short_scenario_file(duration=0.5))
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    secret_file = tmp_path / "run.secret"
+    write_secret_file(secret_file)
     services = [subprocess.Popen([sys.executable, "-m", "cosim.cli", "service", name,
-                                  "--run-id", "by-hand", "--endpoint", endpoint],
+                                  "--run-id", "by-hand", "--endpoint", endpoint,
+                                  "--secret-file", str(secret_file)],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 for name in p.SERVICES]
     try:
         result = Lockstep(scenario, "", tmp_path / "hand", run_id="by-hand", port=port,
-                          spawn_services=False).run()
+                          spawn_services=False, secret_file=secret_file).run()
         assert result.summary["steps"] == 5
         for proc in services:   # they leave on the orchestrator's shutdown message
             assert proc.wait(timeout=10) == 0
@@ -193,8 +197,9 @@ def _alive(pid):
 
 def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenario_file, tmp_path,
                                                                    no_leftover_processes):
-    """SIGKILL to `cosim run`: the services notice (liveliness) and exit; `cosim trace recover`
-    rebuilds a readable MCAP with every intact message."""
+    """SIGKILL to `cosim run`: the services notice (liveliness) and exit; the trace opens with
+    the official mcap reader as it is, every step up to the last completed one, and `cosim
+    trace recover` rewrites it with a summary section."""
     from orchestrator.recorder import recover
     path = short_scenario_file(duration=30.0)
     out = tmp_path / "killed"
@@ -205,10 +210,14 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     services = _descendants(proc.pid)
     proc.kill()
     proc.wait()
-    with pytest.raises(Exception):
-        list(read_messages(trace))          # no summary section: not readable as it is
+    from mcap.reader import make_reader
+    with open(trace, "rb") as f:             # the official reader, as the file is
+        as_left = [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
+    left_steps = sorted({json.loads(data)["step"] for _, _, data in as_left})
+    assert left_steps and left_steps == list(range(left_steps[-1] + 1))
+    assert read_metadata(trace)["scenario"]["toml"] == path.read_text()
     counts = recover(trace, tmp_path / "recovered.mcap")
-    assert counts["messages"] > 0 and counts["metadata"] >= 2 and not counts["clean_end"]
+    assert counts["messages"] == len(as_left) and counts["metadata"] >= 2 and counts["clean_end"]
     cli = subprocess.run([sys.executable, "-m", "cosim.cli", "trace", "recover", str(trace),
                           "--out", str(tmp_path / "cli.mcap")], capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0 and f"{counts['messages']} messages" in cli.stdout
@@ -243,6 +252,9 @@ def test_a_double_ctrl_c_exits_130_and_leaves_no_process(short_scenario_file, tm
     while time.monotonic() < deadline and any(_alive(pid) for pid in children):
         time.sleep(0.05)
     assert not [pid for pid in children if _alive(pid)]
+    # However it ended (a clean close, or the forced exit), the trace opens as it is.
+    steps = sorted({m["step"] for _, _, m in read_messages(trace)})
+    assert steps and steps == list(range(steps[-1] + 1))
 
 
 def test_held_recorder_writes_nothing_until_released_and_close_loses_nothing(tmp_path):

@@ -198,3 +198,50 @@ def test_docs_protocol_md_is_generated_from_the_schemas():
         section = text.split(f"### `{topic}`\n", 1)[1].split("\n### ", 1)[0]
         for name in schema:
             assert f"| `{name}` |" in section, (topic, name)
+
+
+def test_every_service_survives_well_formed_messages_at_wrong_steps():
+    """Issue 15: a stranger's well-formed messages at future steps once made the world
+    raise 'tick N does not follow state N-2'. Whatever order and steps the genuine-looking
+    messages of a run come in, each scheduler refuses or holds them, never raises, fires
+    each reaction for ever later steps, and the world's for every step in turn."""
+    import random
+
+    from orchestrator.inprocess import run_inprocess
+    from services.registry import build_component
+    from tests import helpers
+    sc = helpers.scenario(obstacles=[{"position": [3.0, 5.5], "velocity": [0.0, -0.2]}],
+                          max_duration_s=1.5, planner={"horizon": 10})
+    recorded = run_inprocess(sc).messages
+    rng = random.Random(3)
+    for name in p.SERVICES:
+        component = build_component(name, sc)
+        fired: list[tuple[str, int]] = []
+        for reaction in component.contract:   # record the order reactions fire in
+            handler = getattr(component, reaction.handler)
+
+            def spy(step, inputs, handler=handler, reaction=reaction):
+                fired.append((reaction.name, step))
+                return handler(step, inputs)
+            setattr(component, reaction.handler, spy)
+        scheduler = Scheduler(component)
+        wanted = [(t, m) for t, m in recorded if t in component.reads]
+        sequence = []
+        for topic, message in wanted:
+            sequence.append((topic, message))
+            for _ in range(3):   # the same message moved to a nearby or a far step
+                shift = rng.choice([-2, -1, 1, 2, 3, 50])
+                moved = dict(message, step=max(0, message["step"] + shift))
+                sequence.insert(rng.randrange(len(sequence) + 1), (topic, moved))
+        for topic, message in sequence:
+            scheduler.offer(topic, message)   # must not raise
+        assert sum(scheduler.rejected.values()) > 0, name
+        by_reaction: dict[str, list[int]] = {}
+        for reaction_name, step in fired:
+            by_reaction.setdefault(reaction_name, []).append(step)
+        contiguous = {r.name for r in component.contract if r.contiguous}
+        assert contiguous == ({"state"} if name == "world" else set())
+        for reaction_name, steps in by_reaction.items():
+            assert steps == sorted(set(steps)), (name, reaction_name, steps)
+            if reaction_name in contiguous:
+                assert steps == list(range(len(steps))), (name, reaction_name, steps)

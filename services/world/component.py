@@ -20,8 +20,9 @@ from services.world.core import WorldCore, WorldState
 class WorldComponent(Component):
     name = "world"
 
+    # contiguous: state k is state k-1 advanced by step k-1's inputs, so no step is skipped.
     contract = (Reaction("state", ((p.TICK, 0), (p.SAFETY_COMMAND, -1), (p.CHANNEL_TX, -1)),
-                         (p.WORLD_STATE,), "on_tick"),)
+                         (p.WORLD_STATE,), "on_tick", contiguous=True),)
 
     def __init__(self, scenario: Scenario):
         self.core = WorldCore(scenario)
