@@ -469,6 +469,8 @@ class Lockstep:
                     raise self._died(name, step)
             elif not self._token_present(name):
                 raise self._died(name, step)
+            topic = f"alive/{name}"   # a token withdrawn by someone else: counted
+            self.rejected[topic] = self.rejected.get(topic, 0) + 1
 
     def _token_present(self, name: str) -> bool:
         try:

@@ -98,9 +98,13 @@ def run_keys(run_id: str) -> str:
     return f"{ROOT}/{check_run_id(run_id)}/**"
 
 
+def config_key_topic() -> str:
+    return "orchestrator/config"
+
+
 def config_key(run_id: str) -> str:
     """Queryable on which the orchestrator serves the run's resolved scenario."""
-    return key(run_id, "orchestrator/config")
+    return key(run_id, config_key_topic())
 
 
 def liveliness_key(run_id: str, service: str) -> str:

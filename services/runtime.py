@@ -77,9 +77,10 @@ def liveness_timeout_s(scenario: Scenario) -> float:
     return 2.0 * scenario.orchestrator.step_timeout_s + 5.0
 
 
-def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> Scenario:
-    """The run's resolved scenario, from the orchestrator's queryable. A reply must carry
-    the run's tag: a stranger's queryable on the same key cannot hand us its scenario."""
+def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tuple[Scenario, int]:
+    """The run's resolved scenario, from the orchestrator's queryable, and how many replies
+    were refused. A reply must carry the run's tag: a stranger's queryable on the same key
+    cannot hand us its scenario."""
     config_key = p.config_key(gate.run_id)
     deadline = time.monotonic() + timeout_s
     refused = 0
@@ -94,7 +95,7 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> Sc
             except p.ProtocolError:
                 refused += 1
                 continue
-            return Scenario.from_dict(msgpack.unpackb(payload, raw=False))
+            return Scenario.from_dict(msgpack.unpackb(payload, raw=False)), refused
         time.sleep(0.05)
     raise TimeoutError(f"no scenario from the orchestrator on {config_key} within "
                        f"{timeout_s:.0f} s" + (f" ({refused} unauthenticated replies refused: is "
@@ -207,9 +208,11 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
     session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
                                       config_file=config_file))
     try:
-        scenario = fetch_scenario(session, gate, startup_timeout_s)
+        scenario, refused_replies = fetch_scenario(session, gate, startup_timeout_s)
         component = build_component(name, scenario)
         scheduler = Scheduler(component)
+        if refused_replies:   # counted with the run's other refusals (bus/stats, summary)
+            scheduler.rejected[p.config_key_topic()] += refused_replies
         inbox = Inbox(gate, set(component.reads) | {p.SHUTDOWN})
 
         def stop(_signum, _frame):

@@ -153,9 +153,12 @@ def _refused(summary) -> int:
     return sum(n for per in summary["rejected_messages"].values() for n in per.values())
 
 
-def _assert_unchanged(clean, attacked, sent):
+def _assert_unchanged(clean, attacked, sent, rss):
     assert sent, "the attacker sent nothing"
     assert attacked.summary["status"] == "ok"
+    # Memory stays where a clean run's is (~50-100 MB per service here): nothing a stranger
+    # sends is kept.
+    assert rss and max(rss.values()) < 400, rss
     assert attacked.summary["steps"] == clean["result"].summary["steps"]
     assert _non_stats(clean["result"].trace_path) == _non_stats(attacked.trace_path)
 
@@ -208,8 +211,8 @@ def _spoof_every_key(endpoint, stop, sent, clean, _run):
 
 
 def test_spoofs_of_every_key_at_every_nearby_step_change_nothing(clean, tmp_path, no_leftover_processes):
-    attacked, sent, _ = _attacked(clean, tmp_path, _spoof_every_key)
-    _assert_unchanged(clean, attacked, sent)
+    attacked, sent, rss = _attacked(clean, tmp_path, _spoof_every_key)
+    _assert_unchanged(clean, attacked, sent, rss)
     assert set(sent) >= set(p.SCHEMAS) - {p.ORCHESTRATOR_STATS} - set(map(p.bus_stats, p.SERVICES))
     assert _refused(attacked.summary) >= 1000
     s = attacked.summary
@@ -234,8 +237,8 @@ def _replay_other_recording(endpoint, stop, sent, clean, _run):
 def test_a_replayed_recording_of_another_run_changes_nothing(clean, tmp_path, no_leftover_processes):
     """Same run id, same scenario, messages with the other run's genuine tags: the world
     once raised 'tick N does not follow state N-2' and exited on this."""
-    attacked, sent, _ = _attacked(clean, tmp_path, _replay_other_recording)
-    _assert_unchanged(clean, attacked, sent)
+    attacked, sent, rss = _attacked(clean, tmp_path, _replay_other_recording)
+    _assert_unchanged(clean, attacked, sent, rss)
     assert _refused(attacked.summary) >= len(clean["samples"])
 
 
@@ -264,8 +267,8 @@ def _replay_live(endpoint, stop, sent, _clean, _run):
 def test_genuine_messages_echoed_back_change_nothing(clean, tmp_path, no_leftover_processes):
     """A replay with valid tags passes the gate: the step discipline refuses it (a second
     message for a step, or a step outside the window), counted, never applied."""
-    attacked, sent, _ = _attacked(clean, tmp_path, _replay_live)
-    _assert_unchanged(clean, attacked, sent)
+    attacked, sent, rss = _attacked(clean, tmp_path, _replay_live)
+    _assert_unchanged(clean, attacked, sent, rss)
     assert _refused(attacked.summary) > 0
 
 
@@ -290,12 +293,10 @@ def _oversized(endpoint, stop, sent, _clean, _run):
 def test_oversized_payloads_are_refused_and_memory_stays_bounded(clean, tmp_path,
                                                                  no_leftover_processes):
     attacked, sent, rss = _attacked(clean, tmp_path, _oversized)
-    _assert_unchanged(clean, attacked, sent)
+    # The payloads are refused on their length, before a copy (measured: 69-94 MB per
+    # service, as in a clean run).
+    _assert_unchanged(clean, attacked, sent, rss)
     assert _refused(attacked.summary) > 0
-    # The payloads are refused on their length, before a copy: a service's memory stays
-    # where a clean run's is (measured ~60-110 MB; an 8 MB copy per sample would not).
-    print("services' RSS, MB:", rss)
-    assert max(rss.values()) < 400, rss
 
 
 def _fake_tokens(endpoint, stop, sent, _clean, _run):
@@ -318,8 +319,14 @@ def _fake_tokens(endpoint, stop, sent, _clean, _run):
 def test_fake_liveliness_tokens_neither_start_nor_end_the_run(clean, tmp_path, no_leftover_processes):
     """Four fake tokens at start-up once made step 0 time out; withdrawing a fake
     orchestrator token would end the services; a withdrawn service token, the run."""
-    attacked, sent, _ = _attacked(clean, tmp_path, _fake_tokens, before_start=True)
-    _assert_unchanged(clean, attacked, sent)
+    attacked, sent, rss = _attacked(clean, tmp_path, _fake_tokens, before_start=True)
+    _assert_unchanged(clean, attacked, sent, rss)
+    # The orchestrator checked the withdrawn service tokens (Zenoh reports a withdrawal only
+    # when no token is left on the key, so these are the ones from before the services'
+    # own tokens were there; the services, whose orchestrator token is there all along,
+    # hear of none).
+    refused = attacked.summary["rejected_messages"]["orchestrator"]
+    assert any(refused.get(f"alive/{name}", 0) for name in p.SERVICES), refused
 
 
 def _rogue_config(endpoint, stop, sent, clean, _run):
@@ -346,5 +353,7 @@ def _rogue_config(endpoint, stop, sent, clean, _run):
 
 
 def test_a_stranger_answering_the_config_query_is_not_believed(clean, tmp_path, no_leftover_processes):
-    attacked, sent, _ = _attacked(clean, tmp_path, _rogue_config, before_start=True)
-    _assert_unchanged(clean, attacked, sent)
+    attacked, sent, rss = _attacked(clean, tmp_path, _rogue_config, before_start=True)
+    _assert_unchanged(clean, attacked, sent, rss)
+    refused = attacked.summary["rejected_messages"]
+    assert all(refused[name].get("orchestrator/config", 0) >= 2 for name in p.SERVICES), refused
