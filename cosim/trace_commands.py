@@ -1,4 +1,4 @@
-"""`cosim trace import | export | recover` and the `--channel-trace` option: parsing and
+"""`cosim trace import | export | info | digest | recover` and the `--channel-trace` option: parsing and
 messages; the work is in experiments/channel_traces.py and orchestrator/recorder.py."""
 
 from __future__ import annotations
@@ -106,6 +106,28 @@ def cmd_trace_digest(args) -> int:
     return EXIT_OK
 
 
+def cmd_trace_info(args) -> int:
+    import json
+
+    from orchestrator.recorder import format_trace_info, trace_info
+    path = Path(args.file)
+    if path.is_dir():
+        path = path / "trace.mcap"
+    try:
+        if not path.is_file():
+            raise OutputError(f"{path}: no such file")
+        info = trace_info(path)
+    except OutputError as exc:
+        print(f"cosim trace info: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is named, not raised
+        print(f"cosim trace info: {path}: not a readable trace ({exc.__class__.__name__}: {exc}); "
+              "try cosim trace recover", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps(info, indent=2) if args.json else format_trace_info(info))
+    return EXIT_OK
+
+
 def add_trace_commands(subparsers) -> argparse.ArgumentParser:
     """Register `trace import` and `trace export` on the `cosim` sub-parsers."""
     trace = subparsers.add_parser(
@@ -171,6 +193,17 @@ def add_trace_commands(subparsers) -> argparse.ArgumentParser:
                     "diff the output of two compare directories to check a refactoring.")
     dig.add_argument("directory", metavar="DIR", help="a run, compare or sweep directory, or a .mcap")
     dig.set_defaults(func=cmd_trace_digest)
+
+    info = sub.add_parser(
+        "info", help="what a trace holds and how its run ended (like `mcap info`)",
+        description="Print a trace's duration, steps, channels (schema, encoding, message "
+                    "count), metadata (run id, command, scenario, method, seed, package "
+                    "versions) and the run's outcome recomputed from its messages alone "
+                    "(goal, energies, delivered and lost data, NLOS sending, collisions), and "
+                    "the fault record of a run that failed.")
+    info.add_argument("file", metavar="FILE", help="a trace.mcap, or a run directory holding one")
+    info.add_argument("--json", action="store_true", help="print it as JSON")
+    info.set_defaults(func=cmd_trace_info)
 
     rec = sub.add_parser(
         "recover", help="rebuild a readable MCAP from a trace whose writer was killed",

@@ -117,7 +117,12 @@ not an MCAP well-known encoding, JSON is, so Foxglove and the `mcap` Python read
 without a custom decoder). `log_time` and `publish_time` are the simulated time in
 nanoseconds. Metadata records: `scenario` (`toml`: the file as written, `resolved_json`:
 the settings after overrides), `versions` (package versions, protocol), `run` (run id,
-endpoint, command line). The writer flushes after every step.
+endpoint, command line). The writer closes a chunk after every step and ends the file with a
+provisional footer until the real one is written, so the file opens at any moment. Beside
+these channels the trace holds a Foxglove view of the run on stable topics (`/scene`, `/tf`,
+`/robot/pose`, `/robot/path`, `/plan`: Foxglove's own protobuf schemas; `/series`: JSON),
+derived from the protocol messages (`orchestrator/scene.py`); `read_messages` yields the
+protocol channels only.
 
 ```python
 from orchestrator.recorder import read_messages, read_metadata

@@ -342,7 +342,7 @@ class Lockstep:
                 p.liveliness_key(self.run_id, "orchestrator"))
             with self._trace_section():
                 recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
-                                    {"endpoint": endpoint, "command": " ".join(sys.argv)})
+                                    {"endpoint": endpoint, "command": " ".join(sys.argv)}, scenario=sc)
                 self._recorder = recorder
             if self.spawn_services:
                 self._start_services(endpoint)
@@ -361,6 +361,7 @@ class Lockstep:
                         if topic in produced:   # real time: a late planner's messages come later
                             recorder.write(topic, produced[topic])
                             builder.add(topic, produced[topic])
+                    recorder.write_view(produced)   # the Foxglove scene and series of the step
                     for topic, message, lateness_ms in self.late_messages:
                         recorder.write(topic, message)
                         builder.add(topic, message)
@@ -382,10 +383,12 @@ class Lockstep:
             if fault is not None:
                 self._record_fault(session, recorder, fault)
             self._stop_services(session)
-            if recorder is not None:
-                recorder.close()
-            if session is not None:
-                session.close()
+            try:
+                if recorder is not None:
+                    recorder.close()
+            finally:   # a failed write must not leave the session (and this process) hanging
+                if session is not None:
+                    session.close()
         summary = builder.summary()
         summary["run_id"] = self.run_id
         summary["status"] = "ok"

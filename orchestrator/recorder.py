@@ -34,11 +34,15 @@ from typing import Iterator
 from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
 from mcap.records import DataEnd, Footer
-from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, IndexType, Writer
 
+from orchestrator import scene
+from orchestrator.scene import SceneBuilder
 from services import protocol as p
+from services.settings import Scenario
 
-PACKAGES = ("mmwave-cosim", "eclipse-zenoh", "casadi", "clarabel", "numpy", "msgpack", "mcap")
+PACKAGES = ("mmwave-cosim", "eclipse-zenoh", "casadi", "clarabel", "numpy", "msgpack", "mcap",
+            "foxglove-sdk")
 
 
 def _json_schema(spec) -> dict:
@@ -138,12 +142,19 @@ class _CrashSafeFile:
 
 class Recorder:
     def __init__(self, path: Path, run_id: str, scenario_text: str, scenario_resolved: dict,
-                 extra_metadata: dict[str, str] | None = None):
+                 extra_metadata: dict[str, str] | None = None, scenario: "Scenario | None" = None):
         self.path = Path(path)
         self.run_id = run_id
+        # With the scenario, each step also gets its Foxglove scene and series
+        # (orchestrator/scene.py), built on the writer thread.
+        self._scene = SceneBuilder(scenario) if scenario is not None else None
         self._file = _CrashSafeFile(self.path)
         # Chunks stay small (we flush every step anyway); zstd keeps the file compact.
-        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        # No message indexes: a chunk holds one step, so they would not speed up a read,
+        # and the writer keeps a dict of them per chunk until the end (~1.5 kB per step:
+        # memory that grew with run length; measured in benchmarks/NOTES.md "Memory").
+        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD,
+                              index_types=IndexType.ALL & ~IndexType.MESSAGE)
         self._writer.start(profile="", library="mmwave-cosim")
         self._channels: dict[str, int] = {}
         self._sequence = 0
@@ -177,6 +188,8 @@ class Recorder:
                 kind, *args = job
                 if kind == "msg":
                     self._write_now(*args)
+                elif kind == "view":
+                    self._write_view(*args)
                 elif kind == "meta":
                     self._writer.add_metadata(*args)
                 elif kind == "flush":
@@ -195,6 +208,30 @@ class Recorder:
                                  data=json.dumps(message).encode(), publish_time=log_time,
                                  sequence=self._sequence)
 
+    def _write_view(self, produced: dict[str, dict]) -> None:
+        log_time = int(round(produced[p.WORLD_STATE]["t_s"] * 1e9)) if p.WORLD_STATE in produced else 0
+        for topic, message in self._scene.step(produced):
+            if isinstance(message, dict):
+                channel = self._view_channel(topic, "jsonschema", json.dumps(scene.SERIES_SCHEMA).encode(),
+                                             scene.TOPICS[topic], "json")
+                data = json.dumps(message).encode()
+            else:
+                schema = type(message).get_schema()
+                channel = self._view_channel(topic, schema.encoding, schema.data, schema.name, "protobuf")
+                data = message.encode()
+            self._sequence += 1
+            self._writer.add_message(channel, log_time=log_time, data=data, publish_time=log_time,
+                                     sequence=self._sequence)
+
+    def _view_channel(self, topic: str, schema_encoding: str, schema_data: bytes, schema_name: str,
+                      message_encoding: str) -> int:
+        if topic not in self._channels:
+            schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding,
+                                                     data=schema_data)
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=message_encoding, schema_id=schema_id)
+        return self._channels[topic]
+
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
             schema_id = self._writer.register_schema(
@@ -208,6 +245,12 @@ class Recorder:
         self._raise_pending()
         self._jobs.put(("msg", topic, message))
         self.count += 1
+
+    def write_view(self, produced: dict[str, dict]) -> None:
+        """The step's scene and series (nothing without a scenario)."""
+        self._raise_pending()
+        if self._scene is not None:
+            self._jobs.put(("view", dict(produced)))
 
     def hold(self) -> None:
         """Keep the writer thread from starting new jobs until release()."""
@@ -238,20 +281,24 @@ class Recorder:
 
 
 def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tuple[str, int, dict]]:
-    """(key, log_time_ns, message) for every message of a recorded run, in file order."""
+    """(key, log_time_ns, message) for every protocol message of a recorded run, in file
+    order (the Foxglove scene and series channels are left out)."""
     with open(path, "rb") as f:
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
-            yield channel.topic, message.log_time, json.loads(message.data)
+            if channel.topic.startswith(f"{p.ROOT}/"):
+                yield channel.topic, message.log_time, json.loads(message.data)
 
 
 def deterministic_digest(path: str | Path) -> tuple[str, int]:
-    """(SHA-256 hex, count) over every non-stats message of a trace: its topic without the
+    """(SHA-256 hex, count) over every non-stats protocol message of a trace: its topic without the
     run id, its log time and its recorded bytes. Two runs of the same scenario and seed
     have the same digest; so do two versions of the code that change no result."""
     digest, count = hashlib.sha256(), 0
     with open(path, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if not channel.topic.startswith(f"{p.ROOT}/"):
+                continue   # the Foxglove view is derived from the protocol messages
             # keys are cosim/<run_id>/<topic>
             topic = channel.topic.split("/", 2)[2] if channel.topic.count("/") >= 2 else channel.topic
             if p.is_stats(topic):
@@ -318,3 +365,76 @@ def recover(src: str | Path, dst: str | Path) -> dict:
             counts["error"] = f"{type(exc).__name__}: {exc}"[:300]
         writer.finish()
     return counts
+
+
+def trace_info(path: str | Path) -> dict:
+    """What `cosim trace info` prints: the file (duration, steps, channels with their schema
+    and message counts), its metadata (run, scenario, versions) and the run's outcome
+    recomputed from the trace alone (orchestrator/metrics.py, as summary.json has it)."""
+    from orchestrator import metrics
+    path = Path(path)
+    channels: dict[int, dict] = {}
+    steps: set[int] = set()
+    first = last = None
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            entry = channels.setdefault(channel.id, {
+                "topic": channel.topic, "schema": schema.name if schema else "",
+                "encoding": channel.message_encoding, "messages": 0})
+            entry["messages"] += 1
+            first = message.log_time if first is None else min(first, message.log_time)
+            last = message.log_time if last is None else max(last, message.log_time)
+            if channel.topic.startswith(f"{p.ROOT}/"):
+                steps.add(json.loads(message.data)["step"])
+    meta = read_metadata(path)
+    resolved = json.loads(meta.get("scenario", {}).get("resolved_json", "null") or "null")
+    outcome = None
+    if resolved is not None and steps:
+        scenario = Scenario.from_dict(resolved)
+        run_id = meta.get("run", {}).get("run_id", "")
+        s = metrics.summarize(scenario, ((p.topic_of(run_id, k), m) for k, _t, m in read_messages(path)))
+        outcome = {k: s[k] for k in ("reached_goal", "steps", "duration_s", "motion_energy_J",
+                                     "comm_energy_J", "total_energy_J", "sent_Mb", "lost_Mb",
+                                     "final_buffer_Mb", "nlos_tx_steps", "power_violations",
+                                     "min_clearance_m", "collisions", "cbf_interventions")}
+    return {
+        "file": str(path), "bytes": path.stat().st_size,
+        "start_s": (first or 0) / 1e9, "end_s": (last or 0) / 1e9,
+        "duration_s": ((last or 0) - (first or 0)) / 1e9, "steps": len(steps),
+        "channels": sorted(channels.values(), key=lambda c: c["topic"]),
+        "run": meta.get("run", {}), "versions": meta.get("versions", {}),
+        "scenario": {"name": (resolved or {}).get("name"), "seed": (resolved or {}).get("seed"),
+                     "method": ((resolved or {}).get("planner") or {}).get("method")},
+        "fault": meta.get("fault"), "outcome": outcome,
+    }
+
+
+def format_trace_info(info: dict) -> str:
+    lines = [f"file:      {info['file']} ({info['bytes'] / 1e6:.2f} MB)",
+             f"run:       {info['run'].get('run_id', '?')}  ({info['run'].get('command', '')})",
+             f"scenario:  {info['scenario']['name']}, method {info['scenario']['method']}, "
+             f"seed {info['scenario']['seed']}",
+             f"time:      {info['start_s']:.1f} s to {info['end_s']:.1f} s of simulated time "
+             f"(log time = simulated time since 0), {info['steps']} steps",
+             "versions:  " + ", ".join(f"{k} {v}" for k, v in sorted(info["versions"].items())),
+             "channels:"]
+    width = max((len(c["topic"]) for c in info["channels"]), default=0)
+    for c in info["channels"]:
+        lines.append(f"  {c['topic']:{width}s}  {c['messages']:7d} msgs  {c['schema']} ({c['encoding']})")
+    o = info["outcome"]
+    if o is not None:
+        goal = "reached the goal" if o["reached_goal"] else "did NOT reach the goal"
+        lines += ["outcome (from the trace alone):",
+                  f"  {goal} in {o['duration_s']:.1f} s ({o['steps']} applied steps)",
+                  f"  energy {o['total_energy_J']:.1f} J = motion {o['motion_energy_J']:.1f} J + "
+                  f"communication {o['comm_energy_J']:.3g} J",
+                  f"  delivered {o['sent_Mb']:.0f} Mb, lost {o['lost_Mb']:.1f} Mb, final buffer "
+                  f"{o['final_buffer_Mb']:.0f} Mb; {o['nlos_tx_steps']} steps sending in NLOS, "
+                  f"{o['power_violations']} power violations",
+                  f"  min clearance {o['min_clearance_m']:.2f} m, {o['collisions']} collision steps, "
+                  f"{o['cbf_interventions']} CBF interventions"]
+    if info["fault"]:
+        lines.append(f"fault:     {info['fault'].get('kind')} of {info['fault'].get('service')} at step "
+                     f"{info['fault'].get('step')}: {info['fault'].get('reason', '')[:200]}")
+    return "\n".join(lines)

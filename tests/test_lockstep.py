@@ -213,7 +213,8 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     from mcap.reader import make_reader
     with open(trace, "rb") as f:             # the official reader, as the file is
         as_left = [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
-    left_steps = sorted({json.loads(data)["step"] for _, _, data in as_left})
+    left_steps = sorted({json.loads(data)["step"] for topic, _, data in as_left
+                         if topic.startswith("cosim/")})   # the protocol channels (JSON)
     assert left_steps and left_steps == list(range(left_steps[-1] + 1))
     assert read_metadata(trace)["scenario"]["toml"] == path.read_text()
     counts = recover(trace, tmp_path / "recovered.mcap")
@@ -222,8 +223,8 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
                           "--out", str(tmp_path / "cli.mcap")], capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0 and f"{counts['messages']} messages" in cli.stdout
     assert list(read_messages(tmp_path / "cli.mcap")) == list(read_messages(tmp_path / "recovered.mcap"))
-    msgs = list(read_messages(tmp_path / "recovered.mcap"))
-    assert len(msgs) == counts["messages"]
+    msgs = list(read_messages(tmp_path / "recovered.mcap"))   # the protocol's (the view aside)
+    assert len(msgs) == sum(1 for topic, _, _ in as_left if topic.startswith("cosim/"))
     steps = sorted({m["step"] for _, _, m in msgs})
     assert steps == list(range(steps[-1] + 1))
     assert read_metadata(tmp_path / "recovered.mcap")["scenario"]["toml"] == path.read_text()
