@@ -136,7 +136,7 @@ def cmd_run(args) -> int:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
                           spawn_services=not (args.external_services or args.zenoh_config),
                           zenoh_config_file=args.zenoh_config,
-                          secret_file=args.secret_file).run()
+                          secret_file=args.secret_file, live_port=args.live).run()
     except RunInterrupted as exc:
         print(f"\ncosim run: {exc}; the trace is closed and readable: {out / 'trace.mcap'} "
               f"(fault record {out / 'fault.json'})", file=sys.stderr)
@@ -377,6 +377,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-config", metavar="FILE",
                      help="the orchestrator's Zenoh JSON5 configuration (router with TLS and an ACL "
                           "for services on other hosts: see deploy/); implies --external-services")
+    run.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                     help="serve the run's channels (the same as the trace's) over the Foxglove "
+                          "WebSocket protocol on ws://127.0.0.1:PORT (default 8765) while it runs; "
+                          "in Foxglove: Open connection > Foxglove WebSocket")
     run.add_argument("--realtime", action="store_true",
                      help="pace the cycle to 100 ms of wall-clock time; a planner that misses the "
                           "deadline (orchestrator.realtime_budget_ms) is replaced by a fallback "

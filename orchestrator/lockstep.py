@@ -164,7 +164,8 @@ class Lockstep:
                  run_id: str | None = None, port: int | None = None,
                  progress: Callable[[int, dict], None] | None = None,
                  spawn_services: bool = True, zenoh_config_file: str | None = None,
-                 secret_file: str | Path | None = None, summary_fields: dict | None = None):
+                 secret_file: str | Path | None = None, summary_fields: dict | None = None,
+                 live_port: int | None = None):
         try:   # offline_optimum: its targets come from the proposed run (recorded with the run)
             self.scenario = with_offline_targets(scenario)
         except ValueError as exc:
@@ -178,6 +179,9 @@ class Lockstep:
         # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
         self.spawn_services = spawn_services
         self.zenoh_config_file = zenoh_config_file
+        # cosim run --live: serve the trace's channels over Foxglove's WebSocket protocol.
+        self.live_port = live_port
+        self.live = None
         # Written into summary.json with the run's figures (a batch's run key), in one write.
         self.summary_fields = dict(summary_fields or {})
         # The run's secret: every message of the run carries a tag made with it
@@ -340,9 +344,20 @@ class Lockstep:
                 p.liveliness_prefix(self.run_id), self._on_token)
             orchestrator_token = session.liveliness().declare_token(
                 p.liveliness_key(self.run_id, "orchestrator"))
+            if self.live_port is not None:
+                from orchestrator.live import LiveView
+                try:
+                    self.live = LiveView(self.live_port)
+                except Exception as exc:  # noqa: BLE001 - the SDK's error names the cause
+                    raise RunError(f"--live {self.live_port}: cannot serve on 127.0.0.1:"
+                                   f"{self.live_port}: {exc}", service="orchestrator",
+                                   kind="startup") from None
+                print(f"cosim: live view on ws://127.0.0.1:{self.live.port} (Foxglove: Open "
+                      "connection, Foxglove WebSocket)", file=sys.stderr, flush=True)
             with self._trace_section():
                 recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
-                                    {"endpoint": endpoint, "command": " ".join(sys.argv)}, scenario=sc)
+                                    {"endpoint": endpoint, "command": " ".join(sys.argv)}, scenario=sc,
+                                    live=self.live)
                 self._recorder = recorder
             if self.spawn_services:
                 self._start_services(endpoint)
@@ -389,6 +404,8 @@ class Lockstep:
             finally:   # a failed write must not leave the session (and this process) hanging
                 if session is not None:
                     session.close()
+                if self.live is not None:
+                    self.live.close()
         summary = builder.summary()
         summary["run_id"] = self.run_id
         summary["status"] = "ok"

@@ -37,6 +37,7 @@ from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, IndexType, Writer
 
 from orchestrator import scene
+from orchestrator.live import LiveView
 from orchestrator.scene import SceneBuilder
 from services import protocol as p
 from services.settings import Scenario
@@ -142,12 +143,15 @@ class _CrashSafeFile:
 
 class Recorder:
     def __init__(self, path: Path, run_id: str, scenario_text: str, scenario_resolved: dict,
-                 extra_metadata: dict[str, str] | None = None, scenario: "Scenario | None" = None):
+                 extra_metadata: dict[str, str] | None = None, scenario: "Scenario | None" = None,
+                 live: "LiveView | None" = None):
         self.path = Path(path)
         self.run_id = run_id
         # With the scenario, each step also gets its Foxglove scene and series
         # (orchestrator/scene.py), built on the writer thread.
         self._scene = SceneBuilder(scenario) if scenario is not None else None
+        # cosim run --live: every message written is also served to Foxglove (orchestrator/live.py)
+        self._live = live
         self._file = _CrashSafeFile(self.path)
         # Chunks stay small (we flush every step anyway); zstd keeps the file compact.
         # No message indexes: a chunk holds one step, so they would not speed up a read,
@@ -204,9 +208,11 @@ class Recorder:
     def _write_now(self, topic: str, message: dict) -> None:
         log_time = int(round(message["t_s"] * 1e9))
         self._sequence += 1
-        self._writer.add_message(self._channel(topic), log_time=log_time,
-                                 data=json.dumps(message).encode(), publish_time=log_time,
-                                 sequence=self._sequence)
+        data = json.dumps(message).encode()
+        self._writer.add_message(self._channel(topic), log_time=log_time, data=data,
+                                 publish_time=log_time, sequence=self._sequence)
+        if self._live is not None:
+            self._live.log(p.key(self.run_id, topic), data, log_time)
 
     def _write_view(self, produced: dict[str, dict]) -> None:
         log_time = int(round(produced[p.WORLD_STATE]["t_s"] * 1e9)) if p.WORLD_STATE in produced else 0
@@ -222,6 +228,8 @@ class Recorder:
             self._sequence += 1
             self._writer.add_message(channel, log_time=log_time, data=data, publish_time=log_time,
                                      sequence=self._sequence)
+            if self._live is not None:
+                self._live.log(topic, data, log_time)
 
     def _view_channel(self, topic: str, schema_encoding: str, schema_data: bytes, schema_name: str,
                       message_encoding: str) -> int:
@@ -230,14 +238,18 @@ class Recorder:
                                                      data=schema_data)
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=message_encoding, schema_id=schema_id)
+            if self._live is not None:
+                self._live.advertise(topic, schema_name, schema_encoding, schema_data, message_encoding)
         return self._channels[topic]
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            schema_id = self._writer.register_schema(
-                name=topic, encoding="jsonschema", data=json.dumps(topic_schema(topic)).encode())
+            schema_data = json.dumps(topic_schema(topic)).encode()
+            schema_id = self._writer.register_schema(name=topic, encoding="jsonschema", data=schema_data)
             self._channels[topic] = self._writer.register_channel(
                 topic=p.key(self.run_id, topic), message_encoding="json", schema_id=schema_id)
+            if self._live is not None:
+                self._live.advertise(p.key(self.run_id, topic), topic, "jsonschema", schema_data, "json")
         return self._channels[topic]
 
     # ------------------------------------------------------------------ API (any thread)

@@ -125,7 +125,7 @@ def pytest_runtest_makereport(item, call):
 # Tests that start OS processes (services, a `cosim` command, a Dask cluster): slower, and
 # what `pytest -m "not process"` leaves out for a quick run of the unit tests.
 PROCESS_MODULES = {"test_lockstep", "test_faults", "test_deploy", "test_batch_interrupt",
-                   "test_cli_input", "test_hostile_bus", "test_memory"}
+                   "test_cli_input", "test_hostile_bus", "test_memory", "test_live"}
 PROCESS_FIXTURES = {"no_leftover_processes", "traces"}   # traces: test_plots' recorded runs
 
 

@@ -1,0 +1,105 @@
+"""`cosim run --live` (issue 16): a real WebSocket client joins a live run through the
+Foxglove WebSocket protocol, subscribes to everything advertised, and receives exactly
+what the trace records (same topics, schemas, bytes and log times)."""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+
+from mcap.reader import make_reader
+from websockets.sync.client import connect
+
+from orchestrator import scene
+from orchestrator.lockstep import Lockstep
+from orchestrator.scenario import load_scenario
+from services import protocol as p
+
+
+class Viewer:
+    """A Foxglove WebSocket client of our own (protocol foxglove.sdk.v1): takes every
+    advertised channel, subscribes to each, and collects the message frames."""
+
+    def __init__(self, port: int):
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10)
+        self.channels: dict[int, dict] = {}
+        self.subscribed: dict[int, int] = {}   # subscription id -> channel id
+        self.frames: list[tuple[int, int, bytes]] = []   # (channel id, log time, payload)
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._read)
+        self.thread.start()
+
+    def _read(self) -> None:
+        while not self.stop.is_set():
+            try:
+                data = self.ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - the server went away at the end of the run
+                return
+            if isinstance(data, str):
+                op = json.loads(data)
+                if op["op"] == "advertise":
+                    new = []
+                    with self.lock:
+                        for channel in op["channels"]:
+                            self.channels[channel["id"]] = channel
+                            sub_id = len(self.subscribed) + 1
+                            self.subscribed[sub_id] = channel["id"]
+                            new.append({"id": sub_id, "channelId": channel["id"]})
+                    self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+            elif data[0] == 0x01:   # message data: opcode, subscription id, log time, payload
+                sub_id, log_time = struct.unpack_from("<IQ", data, 1)
+                with self.lock:
+                    self.frames.append((self.subscribed[sub_id], log_time, bytes(data[13:])))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=10)
+        self.ws.close()
+
+
+def test_a_websocket_client_sees_the_run_as_the_trace_records_it(short_scenario_file, tmp_path,
+                                                                  no_leftover_processes):
+    scenario, _ = load_scenario(short_scenario_file(duration=2.0))
+    run = None
+    viewer: Viewer | None = None
+
+    def join(step, _produced):
+        nonlocal viewer
+        if step == 0:   # every channel exists after step 0: wait until the viewer has them all
+            viewer = Viewer(run.live.port)
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                with viewer.lock:
+                    if len(viewer.subscribed) >= 19:
+                        break
+                time.sleep(0.02)
+            time.sleep(0.3)   # the subscriptions reach the server
+
+    run = Lockstep(scenario, "", tmp_path / "live", run_id="live", live_port=0, progress=join)
+    try:
+        result = run.run()
+    finally:
+        if viewer is not None:
+            viewer.close()
+    with open(result.trace_path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        recorded = {(c.topic, m.log_time): m.data for _s, c, m in reader.iter_messages()}
+        schemas = {c.topic: (summary.schemas[c.schema_id].name, c.message_encoding)
+                   for c in summary.channels.values()}
+    # The advertised channels are the trace's, with the same schema names and encodings.
+    advertised = {c["topic"]: (c["schemaName"], c["encoding"]) for c in viewer.channels.values()}
+    assert advertised == schemas
+    assert set(scene.TOPICS) <= set(advertised) and p.key("live", p.WORLD_STATE) in advertised
+    # Every message of steps 2..last reached the viewer with the bytes and log time recorded.
+    topic_of = {cid: c["topic"] for cid, c in viewer.channels.items()}
+    received = {(topic_of[cid], t): data for cid, t, data in viewer.frames}
+    later = {k: v for k, v in recorded.items() if k[1] >= round(2 * scenario.dt_s * 1e9)}
+    assert later and all(received.get(k) == v for k, v in later.items()), \
+        sorted(k for k, v in later.items() if received.get(k) != v)[:5]
+    assert result.summary["status"] == "ok"
