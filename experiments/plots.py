@@ -21,6 +21,10 @@ by scenario name and seed, and the figures go to ``DIR/figures/``:
 ``fig4_psi_<scenario>_<method>_seed<S>.png`` (paper Fig. 4), only when the runs of one
     method differ in ``buffer.psi_Mbps``: that method's trajectories for every psi on the
     same snapshot panels, over the CNR map of each snapshot time, legend by psi.
+``fig5_energy_vs_time_<scenario>.png``, ``fig7_energy_breakdown_<scenario>.png``, when a
+    scenario has runs of two or more methods: energy against time to goal per run, and
+    per method the mean motion and communication energy stacked, with the 95 % interval
+    of the total, one panel per power policy. ``fig6``: a sweep's paired reductions.
 
 By default only the lowest seed of each scenario is drawn (``all_seeds=True``: every seed).
 Snapshot times default to evenly spaced times over the runs' durations (``times_s`` to
@@ -696,6 +700,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
         groups = [g for g in groups if g.seed == lowest[g.name]]
     out.mkdir(parents=True, exist_ok=True)
     written = [figure_energy_time(name, same, out) for name, same in energy_time]
+    written += [figure_energy_breakdown(name, same, out) for name, same in energy_time]
     written += [figure_reductions(path, out) for path in sweeps]
     for g in groups:
         written.append(figure_snapshots(g, out, times_s))
@@ -731,6 +736,69 @@ def figure_energy_time(name: str, runs: Sequence[RunTrace], out: Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     path = out / f"fig5_energy_vs_time_{_slug(name)}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def energy_breakdown(runs: Sequence[RunTrace]) -> dict[str, dict[str, dict]]:
+    """Per power policy and method: the mean motion and communication energy over the runs
+    (seeds), and the total's mean with its 95 % Student-t interval (experiments/stats.py;
+    NaN with one run)."""
+    from experiments.stats import estimate
+    out: dict[str, dict[str, dict]] = {}
+    for policy in ("report", "clip"):
+        mine = [r for r in runs if r.scenario.channel.power_policy == policy]
+        for method in [m for m in METHOD_ORDER if any(r.method == m for r in mine)]:
+            rows = [r.summary for r in mine if r.method == method]
+            total = estimate([s["total_energy_J"] for s in rows])
+            out.setdefault(policy, {})[method] = {
+                "n": len(rows), "motion_J": float(np.mean([s["motion_energy_J"] for s in rows])),
+                "comm_J": float(np.mean([s["comm_energy_J"] for s in rows])),
+                "total_J": total.mean, "ci_low": total.ci_low, "ci_high": total.ci_high}
+    return out
+
+
+def draw_energy_breakdown(axes, breakdown: dict[str, dict[str, dict]]) -> dict[str, list]:
+    """One panel per power policy: per method a bar of the mean motion energy with the mean
+    communication energy stacked on it, and the 95 % interval of the total as an error bar.
+    Returns, per policy, the (method, motion bar, communication bar) drawn."""
+    drawn: dict[str, list] = {}
+    for ax, (policy, methods) in zip(axes, breakdown.items()):
+        names = list(methods)
+        x = np.arange(len(names))
+        motion = np.array([methods[m]["motion_J"] for m in names])
+        comm = np.array([methods[m]["comm_J"] for m in names])
+        colours = [METHOD_COLOURS.get(m, "#999999") for m in names]
+        lower = ax.bar(x, motion, color=colours, edgecolor="#333333", linewidth=0.6, label="motion")
+        upper = ax.bar(x, comm, bottom=motion, color=colours, edgecolor="#333333", linewidth=0.6,
+                       hatch="//", alpha=0.55, label="communication")
+        low = np.array([methods[m]["ci_low"] for m in names])
+        high = np.array([methods[m]["ci_high"] for m in names])
+        total = motion + comm
+        has_ci = np.isfinite(low) & np.isfinite(high)
+        ax.errorbar(x[has_ci], total[has_ci], yerr=[total[has_ci] - low[has_ci], high[has_ci] - total[has_ci]],
+                    fmt="none", ecolor="black", capsize=4, linewidth=1.2)
+        for xi, m in zip(x, names):
+            ax.annotate(f"{methods[m]['total_J']:.0f} J\n(n={methods[m]['n']})", (xi, total[xi]),
+                        xytext=(0, 14), textcoords="offset points", ha="center", fontsize=7)
+        ax.set_xticks(x, [METHOD_NAMES.get(m, m) for m in names], rotation=25, ha="right", fontsize=8)
+        ax.set_ylabel("energy per mission (J): motion + communication (hatched)")
+        ax.set_title(f"'{policy}' power policy")
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.set_ylim(0, max(float(np.nanmax(np.where(has_ci, high, total))), 1e-9) * 1.18)
+        drawn[policy] = list(zip(names, lower.patches, upper.patches))
+    return drawn
+
+
+def figure_energy_breakdown(name: str, runs: Sequence[RunTrace], out: Path) -> Path:
+    """fig7: energy per method, motion and communication stacked, 95 % CIs, both policies."""
+    breakdown = energy_breakdown(runs)
+    fig, axes = plt.subplots(1, len(breakdown), figsize=(6.0 * len(breakdown), 5.5),
+                             layout="constrained", squeeze=False)
+    draw_energy_breakdown(axes[0], breakdown)
+    fig.suptitle(f"{name}: energy per mission by method (mean over seeds; bars: 95 % CI of the total)")
+    path = out / f"fig7_energy_breakdown_{_slug(name)}.png"
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
@@ -139,7 +140,7 @@ def test_plot_compare_directory(traces, tmp_path):
     written = plots.plot_directory(compare)
     names = sorted(f.name for f in written)
     assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png",
-                     "fig5_energy_vs_time_scenario1.png"]
+                     "fig5_energy_vs_time_scenario1.png", "fig7_energy_breakdown_scenario1.png"]
     assert all(path.parent == compare / "figures" for path in written)
     by_name = {f.name: f for f in written}
     _check_png(by_name["fig5_energy_vs_time_scenario1.png"], (700, 1100), (500, 800))
@@ -171,7 +172,8 @@ def test_plot_psi_sweep_at_any_depth(traces):
     written = plots.plot_directory(traces)
     names = sorted(f.name for f in written)
     assert names == ["fig2_snapshots_scenario1_seed1.png", "fig3_timeseries_scenario1_seed1.png",
-                     "fig4_psi_scenario1_proposed_seed1.png", "fig5_energy_vs_time_scenario1.png"]
+                     "fig4_psi_scenario1_proposed_seed1.png", "fig5_energy_vs_time_scenario1.png",
+                     "fig7_energy_breakdown_scenario1.png"]
     by_name = {f.name: f for f in written}
     _check_png(by_name["fig2_snapshots_scenario1_seed1.png"], (1200, 2200), (1000, 1800))
     _check_png(by_name["fig4_psi_scenario1_proposed_seed1.png"], (1200, 2200), (400, 900))
@@ -243,3 +245,53 @@ def test_offline_optimums_targets_do_not_label_a_run():
     runs = [Run("proposed", (0.0, 1e9)), Run("offline_optimum", (11.9, 182.0))]
     plots.label_runs(runs)
     assert [r.label for r in runs] == ["proposed", "offline optimum"]
+
+
+def test_energy_breakdown_stacks_the_runs_means_with_their_intervals(traces, tmp_path):
+    """fig7: the bars drawn are the runs' own mean motion and communication energies, the
+    interval is the Student-t one of the totals, and both policies get a panel."""
+    runs = [plots.load_run(t) for t in plots.find_traces(traces / "compare")]
+    # A second seed of each method under 'clip', made up from the first by scaling, so the
+    # interval is defined: what is checked is the arithmetic and the drawing.
+    import copy
+    extra = []
+    for run in runs:
+        for scale in (0.9, 1.1):
+            other = copy.copy(run)
+            other.summary = {**run.summary, **{k: run.summary[k] * scale for k in
+                                               ("motion_energy_J", "comm_energy_J", "total_energy_J")}}
+            other.scenario = _with_policy(run.scenario, "clip")
+            extra.append(other)
+    breakdown = plots.energy_breakdown(runs + extra)
+    assert set(breakdown) == {"report", "clip"}
+    for method, row in breakdown["report"].items():
+        mine = [r.summary for r in runs if r.method == method]
+        assert row["n"] == len(mine) == 1 and math.isnan(row["ci_low"])
+        assert row["motion_J"] == pytest.approx(mine[0]["motion_energy_J"])
+        assert row["comm_J"] == pytest.approx(mine[0]["comm_energy_J"])
+    for method, row in breakdown["clip"].items():
+        base = next(r.summary for r in runs if r.method == method)
+        assert row["n"] == 2 and row["total_J"] == pytest.approx(base["total_energy_J"])
+        half = 12.706204736 * (0.1 * base["total_energy_J"] * math.sqrt(2)) / math.sqrt(2)
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx(
+            (base["total_energy_J"] - half, base["total_energy_J"] + half), rel=1e-6)
+    fig, axes = plt.subplots(1, 2)
+    drawn = plots.draw_energy_breakdown(axes, breakdown)
+    for policy, bars in drawn.items():
+        for method, lower, upper in bars:
+            row = breakdown[policy][method]
+            assert lower.get_height() == pytest.approx(row["motion_J"])
+            assert upper.get_y() == pytest.approx(row["motion_J"])
+            assert upper.get_height() == pytest.approx(row["comm_J"])
+        assert [t.get_text() for t in axes[list(drawn).index(policy)].get_xticklabels()] == \
+            [plots.METHOD_NAMES.get(m, m) for m, _, _ in bars]
+    plt.close(fig)
+    path = plots.figure_energy_breakdown("short", runs + extra, tmp_path)
+    assert path.name == "fig7_energy_breakdown_short.png" and path.stat().st_size > 20_000
+
+
+def _with_policy(scenario, policy):
+    from services.settings import Scenario
+    d = scenario.to_dict()
+    d["channel"]["power_policy"] = policy
+    return Scenario.from_dict(d)
