@@ -158,6 +158,9 @@ class RunTrace:
     obstacle_radius_m: np.ndarray  # (M,)
     los: np.ndarray                # (K,) 1.0 / 0.0, NaN where channel/link is missing
     tx_power_W: np.ndarray         # (K,) NaN where channel/tx is missing
+    rate_cmd_Mbps: np.ndarray      # (K,) channel/tx, NaN where missing
+    rate_sent_Mbps: np.ndarray
+    rate_max_power_Mbps: np.ndarray
     summary: dict                  # orchestrator/metrics.py's summary, from the trace
     label: str = ""
     colour: str = "#ffffff"
@@ -240,6 +243,9 @@ def load_run(trace: Path) -> RunTrace:
         obstacle_ids=ids, obstacles_xy=obstacles, obstacle_radius_m=radius,
         los=np.array([float(links[k]["los"]) if k in links else nan for k in steps]),
         tx_power_W=np.array([txs[k]["tx_power_W"] if k in txs else nan for k in steps]),
+        rate_cmd_Mbps=np.array([txs[k]["rate_cmd_Mbps"] if k in txs else nan for k in steps]),
+        rate_sent_Mbps=np.array([txs[k]["rate_sent_Mbps"] if k in txs else nan for k in steps]),
+        rate_max_power_Mbps=np.array([txs[k]["rate_max_power_Mbps"] if k in txs else nan for k in steps]),
         summary=metrics.summarize(scenario, messages))
 
 
@@ -526,14 +532,47 @@ def power_floor_W(runs: Sequence[RunTrace]) -> float:
     return float(10.0 ** (math.floor(math.log10(positive.min())) - 1))
 
 
+def nlos_spans(run: RunTrace) -> list[tuple[float, float]]:
+    """(start, end) times of each stretch of consecutive NLOS steps of a run (a step lasts
+    from its time to the next step's)."""
+    spans, start = [], None
+    t_end = np.append(run.t_s[1:], run.t_s[-1] + run.scenario.dt_s)
+    for t0, t1, los in zip(run.t_s, t_end, run.los):
+        if los == 0.0 and start is None:
+            start = t0
+        if los != 0.0 and start is not None:
+            spans.append((float(start), float(t0)))
+            start = None
+        last = t1
+    if start is not None:
+        spans.append((float(start), float(last)))
+    return spans
+
+
 def figure_timeseries(group: Group, out: Path) -> Path:
+    fig = draw_timeseries(group)
+    path = out / f"fig3_timeseries_{_slug(group.name)}_seed{group.seed}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def draw_timeseries(group: Group):
+    """Fig. 3: transmit power, rate (commanded, sent and R^P_max), buffer and LOS over time,
+    every run of the group on the same time axis, each run's NLOS spans shaded in its colour
+    on every panel. Returns the figure (axes: power, rate, buffer, LOS)."""
     runs = group.runs
     sc = group.scenario
     floor = power_floor_W(runs)
-    fig, (ax_p, ax_b, ax_l) = plt.subplots(
-        3, 1, figsize=(13.0, 9.4), sharex=True, layout="constrained",
-        gridspec_kw={"height_ratios": (1.4, 1.2, 0.8)})
+    fig, (ax_p, ax_r, ax_b, ax_l) = plt.subplots(
+        4, 1, figsize=(13.0, 11.5), sharex=True, layout="constrained",
+        gridspec_kw={"height_ratios": (1.4, 1.2, 1.2, 0.8)})
     n = len(runs)
+    for run in runs:   # behind everything: where each run had no line of sight
+        for t0, t1 in nlos_spans(run):
+            for ax in (ax_p, ax_r, ax_b, ax_l):
+                ax.axvspan(t0, t1, color=run.colour, alpha=0.12, linewidth=0, zorder=0,
+                           gid=f"nlos:{run.label}")
     # Coinciding lines (the fixed-rate baselines hold the same buffer, share LOS steps):
     # earlier runs are drawn wider and below, so every run stays visible as a stripe.
     widths = [1.4 + 0.9 * (n - 1 - k) for k in range(n)]
@@ -547,6 +586,14 @@ def figure_timeseries(group: Group, out: Path) -> Path:
         # Solid in the power panel: dashes break up a step line that changes every step.
         ax_p.step(run.t_s, power, where="post", label=f"{run.label}\n({run.outcome()})",
                   **{**style, "linestyle": "-"})
+        ax_r.step(run.t_s, run.rate_sent_Mbps, where="post", label=f"{run.label}: sent",
+                  **{**style, "linestyle": "-"}, gid=f"sent:{run.label}")
+        ax_r.step(run.t_s, run.rate_cmd_Mbps, where="post", label=f"{run.label}: commanded",
+                  color=run.colour, linestyle="--", linewidth=1.2, zorder=20 + k,
+                  gid=f"cmd:{run.label}")
+        ax_r.step(run.t_s, run.rate_max_power_Mbps, where="post",
+                  label=f"{run.label}: R^P_max (the most P_max can send)", color=run.colour,
+                  linestyle=":", linewidth=1.2, zorder=20 + k, gid=f"rmax:{run.label}")
         ax_b.plot(run.t_s, run.buffer_Mb, label=run.label, **style)
         ax_l.step(run.t_s, run.los + off, where="post", label=run.label, **style)
     p_max = sorted({r.scenario.channel.p_max_W for r in runs})
@@ -561,6 +608,13 @@ def figure_timeseries(group: Group, out: Path) -> Path:
                    f"CNR, '{sc.channel.power_policy}' policy)", fontsize=10)
     ax_p.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax_p.grid(True, which="major", alpha=0.3)
+    top = max(float(np.nanmax(np.concatenate([r.rate_cmd_Mbps, r.rate_sent_Mbps]))) for r in runs)
+    ax_r.set_ylim(0.0, max(top, 1.0) * 1.25)   # R^P_max in LOS is far above: clipped at the top
+    ax_r.set_ylabel("rate (Mbps)")
+    ax_r.set_title("rate (channel/tx): commanded (dashed), sent (solid), R^P_max at the realised "
+                   "CNR (dotted; above the top in LOS); shaded: each run's NLOS steps", fontsize=10)
+    ax_r.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax_r.grid(True, alpha=0.3)
     for value in sorted({r.scenario.buffer.max_Mb for r in runs}):
         ax_b.axhline(value, color="red", linestyle="--", linewidth=1.3,
                      label=f"capacity L_max = {value:g} Mb")
@@ -581,12 +635,9 @@ def figure_timeseries(group: Group, out: Path) -> Path:
     ax_l.set_xlabel("time (s)")
     ax_l.grid(True, alpha=0.3)
     ax_l.set_xlim(0.0, max(r.duration_s for r in runs) * 1.01 + sc.dt_s)
-    fig.suptitle(f"{group.name}, seed {group.seed}: transmit power, buffer and LOS over time "
-                 "(Fig. 3 style; lines end when a run ends)", fontsize=11)
-    path = out / f"fig3_timeseries_{_slug(group.name)}_seed{group.seed}.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    fig.suptitle(f"{group.name}, seed {group.seed}: transmit power, rate, buffer and LOS over "
+                 "time (Fig. 3 style; lines end when a run ends)", fontsize=11)
+    return fig
 
 
 # ----------------------------------------------------------------------------- Fig. 4

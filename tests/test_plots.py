@@ -295,3 +295,43 @@ def _with_policy(scenario, policy):
     d = scenario.to_dict()
     d["channel"]["power_policy"] = policy
     return Scenario.from_dict(d)
+
+
+def test_fig3_has_a_rate_panel_and_shades_each_runs_nlos_spans(traces):
+    """Fig. 3's content, not only its file: four panels; the rate panel draws each run's
+    commanded and sent rate and R^P_max as recorded; every NLOS stretch of every run is
+    shaded on every panel."""
+    import dataclasses
+    runs = [plots.load_run(t) for t in plots.find_traces(traces / "compare")]
+    # The 2 s runs stay in LOS: give the first a known LOS pattern (two NLOS stretches, the
+    # second running to the end) to check the spans and their shading.
+    k = len(runs[0].los)
+    pattern = np.ones(k)
+    pattern[3:6] = 0.0
+    pattern[k - 4:] = 0.0
+    runs[0] = dataclasses.replace(runs[0], los=pattern)
+    dt = runs[0].scenario.dt_s
+    spans = [t for span in plots.nlos_spans(runs[0]) for t in span]
+    assert spans == pytest.approx([3 * dt, 6 * dt, (k - 4) * dt, runs[0].t_s[-1] + dt])
+    plots.label_runs(runs)
+    group = plots.group_runs(runs)[0]
+    fig = plots.draw_timeseries(group)
+    axes = fig.axes[:4]
+    assert [ax.get_ylabel() for ax in axes] == ["transmit power (W, log scale)", "rate (Mbps)",
+                                                "buffer length (Mb)", "LOS status"]
+    ax_r = axes[1]
+    for run in group.runs:
+        lines = {line.get_gid(): line for line in ax_r.get_lines() if line.get_gid()}
+        for kind, values in (("sent", run.rate_sent_Mbps), ("cmd", run.rate_cmd_Mbps),
+                             ("rmax", run.rate_max_power_Mbps)):
+            line = lines[f"{kind}:{run.label}"]
+            np.testing.assert_allclose(line.get_xdata(), run.t_s)
+            np.testing.assert_allclose(line.get_ydata(), values)
+        spans = plots.nlos_spans(run)
+        assert spans == [(t0, t1) for t0, t1 in spans if t1 > t0]
+        nlos_steps = int(np.sum(run.los == 0.0))
+        assert sum(round((t1 - t0) / run.scenario.dt_s) for t0, t1 in spans) == nlos_steps
+        for ax in axes:
+            shaded = [patch for patch in ax.patches if patch.get_gid() == f"nlos:{run.label}"]
+            assert len(shaded) == len(spans)
+    plt.close(fig)
