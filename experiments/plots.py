@@ -414,8 +414,10 @@ def _draw_scene(ax, scenario: Scenario, history: np.ndarray, radii: np.ndarray) 
             linestyle="none", zorder=7)
     ax.plot([gx], [gy], marker="o", markersize=8, color="black", markeredgecolor="white",
             linestyle="none", zorder=7)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
+    # The base station may sit on the workspace's edge or outside it: keep it in view.
+    margin = 0.04 * max(x1 - x0, y1 - y0)
+    ax.set_xlim(min(x0, bx - margin), max(x1, bx + margin))
+    ax.set_ylim(min(y0, by - margin), max(y1, by + margin))
     ax.set_aspect("equal")
 
 
@@ -423,11 +425,38 @@ def _outline(width: float) -> list:
     return [patheffects.withStroke(linewidth=width + 1.0, foreground="black")]
 
 
+def nlos_sending(run: RunTrace) -> np.ndarray:
+    """Step indices at which the run sent data without line of sight."""
+    return np.flatnonzero((run.los == 0.0) & (np.nan_to_num(run.rate_sent_Mbps) > 0.0))
+
+
 def _draw_robot(ax, run: RunTrace, i: int, width: float = 2.2, zorder: float = 6) -> None:
     ax.plot(run.xy[:i + 1, 0], run.xy[:i + 1, 1], color=run.colour, linewidth=width,
             zorder=zorder, path_effects=_outline(width), solid_capstyle="round")
+    sending = nlos_sending(run)
+    sending = sending[sending <= i]
+    if sending.size:   # where it transmitted in NLOS, up to now
+        ax.plot(run.xy[sending, 0], run.xy[sending, 1], marker="x", markersize=6, color="red",
+                markeredgewidth=1.6, linestyle="none", zorder=zorder + 0.4, gid=f"nlos_tx:{run.label}")
     ax.plot([run.xy[i, 0]], [run.xy[i, 1]], marker="o", markersize=6.5, color=run.colour,
             markeredgecolor="black", linestyle="none", zorder=zorder + 0.5)
+
+
+def distinct_rows(runs: Sequence[RunTrace]) -> list[tuple[RunTrace, str]]:
+    """The runs of Fig. 2, one row per distinct path: runs of the same method whose paths
+    coincide (the 'clip' and 'report' power policies often drive the same path) share a
+    row, labelled with both."""
+    rows: list[tuple[RunTrace, list[str]]] = []
+    for run in runs:
+        for first, labels in rows:
+            if first.method == run.method and first.xy.shape == run.xy.shape \
+                    and np.allclose(first.xy, run.xy, atol=1e-9):
+                labels.append(run.label)
+                break
+        else:
+            rows.append((run, [run.label]))
+    return [(first, " = ".join(labels) + (" (same path)" if len(labels) > 1 else ""))
+            for first, labels in rows]
 
 
 def _scene_legend_handles(scenario: Scenario) -> list:
@@ -467,7 +496,18 @@ def _map_note(scenario: Scenario) -> str:
 # ----------------------------------------------------------------------------- Fig. 2
 
 def figure_snapshots(group: Group, out: Path, times_s: Sequence[float] | None = None) -> Path:
-    runs = group.runs
+    fig = draw_snapshots(group, times_s)
+    path = out / f"fig2_snapshots_{_slug(group.name)}_seed{group.seed}.png"
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def draw_snapshots(group: Group, times_s: Sequence[float] | None = None):
+    """Fig. 2: one row per distinct path (distinct_rows), one column per snapshot time."""
+    rows = distinct_rows(group.runs)
+    runs = [run for run, _ in rows]
+    row_labels = [label for _, label in rows]
     sc = group.scenario
     times = [_round_time(t, sc.dt_s) for t in (times_s or snapshot_times(runs))]
     cache: dict[tuple, np.ndarray] = {}
@@ -499,22 +539,22 @@ def figure_snapshots(group: Group, out: Path, times_s: Sequence[float] | None = 
             ax.set_title(title, fontsize=9.5)
             if r == n_rows - 1:
                 ax.set_xlabel("x (m)")
-            if c == 0:
-                ax.set_ylabel(f"{run.label}\ny (m)", fontsize=9.5)
+            if c == 0:   # wrapped, so that long labels do not run into the next row
+                ax.set_ylabel(f"{_wrap(row_labels[r], 30)}\ny (m)", fontsize=9)
     fig.colorbar(image, ax=axes, label=CNR_LABEL, shrink=min(1.0, 0.5 + 0.15 * n_rows),
                  aspect=30)
     robots = [Line2D([], [], color=run.colour, linewidth=2.2, path_effects=_outline(2.2),
                      marker="o", markevery=[-1], markeredgecolor="black",
-                     label=f"robot: {run.label} ({run.outcome()})") for run in runs]
+                     label=f"robot: {label} ({run.outcome()})") for run, label in rows]
+    if any(nlos_sending(run).size for run in runs):
+        robots.append(Line2D([], [], marker="x", color="red", markeredgewidth=1.6, linestyle="none",
+                             label="sent data in NLOS here"))
     fig.legend(handles=robots + _scene_legend_handles(sc), loc="outside lower center",
                ncol=3, fontsize=8.5, frameon=False)
     note = "" if group.shared_world else "  [runs saw different obstacles: each row its own]"
     fig.suptitle(f"{group.name}, seed {group.seed}: trajectories at successive times "
                  f"(Fig. 2 style){note}\n{_wrap(_map_note(sc), 120)}", fontsize=10.5)
-    path = out / f"fig2_snapshots_{_slug(group.name)}_seed{group.seed}.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def _wrap(text: str, width: int) -> str:

@@ -335,3 +335,37 @@ def test_fig3_has_a_rate_panel_and_shades_each_runs_nlos_spans(traces):
             shaded = [patch for patch in ax.patches if patch.get_gid() == f"nlos:{run.label}"]
             assert len(shaded) == len(spans)
     plt.close(fig)
+
+
+def test_fig2_merges_coinciding_paths_shows_the_base_station_and_marks_nlos_sending(traces):
+    import dataclasses
+    runs = [plots.load_run(t) for t in plots.find_traces(traces / "compare")]
+    proposed = next(r for r in runs if r.method == "proposed")
+    # The same path under 'clip' (as the two policies often drive), and NLOS sending at
+    # steps 4 and 5 of the 'report' run.
+    clip = dataclasses.replace(proposed, scenario=_with_policy(proposed.scenario, "clip"))
+    los = np.ones(len(proposed.los))
+    los[4:7] = 0.0
+    sent = np.nan_to_num(proposed.rate_sent_Mbps).copy()
+    sent[6] = 0.0
+    report = dataclasses.replace(proposed, los=los, rate_sent_Mbps=sent)
+    others = [r for r in runs if r.method != "proposed"]
+    group_runs = [report, clip, *others]
+    plots.label_runs(group_runs)
+    rows = plots.distinct_rows(group_runs)
+    assert len(rows) == 1 + len(others)
+    assert rows[0][0] is report and "same path" in rows[0][1] and clip.label in rows[0][1]
+    assert list(plots.nlos_sending(report)) == [4, 5]
+    group = plots.group_runs(group_runs)[0]
+    fig = plots.draw_snapshots(group, times_s=[report.t_s[-1]])
+    axes = [ax for ax in fig.axes if ax.get_title().startswith("t = ")]
+    assert len(axes) == len(rows)
+    bx, by = group.scenario.base_station.position
+    for ax in axes:
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        assert x0 < bx < x1 and y0 < by < y1   # strictly inside: the marker is whole
+    marks = [line for line in axes[0].get_lines() if line.get_gid() == f"nlos_tx:{report.label}"]
+    assert len(marks) == 1
+    np.testing.assert_allclose(np.column_stack(marks[0].get_data()), report.xy[[4, 5]])
+    assert rows[0][1].split(" (")[0].split(" = ")[0] in axes[0].get_ylabel().replace("\n", " ")
+    plt.close(fig)
