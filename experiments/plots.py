@@ -8,16 +8,20 @@ comparison of methods, a psi sweep, several seeds). Every ``trace.mcap`` below i
 by scenario name and seed, and the figures go to ``DIR/figures/``:
 
 ``fig2_snapshots_<scenario>_seed<S>.png`` (paper Fig. 2)
-    One row per run variant (method, and psi or other settings where the runs differ),
+    One row per run variant (method, and psi or other settings where the runs differ;
+    variants of one method whose paths coincide, e.g. the two power policies, share a row),
     one column per snapshot time. Each panel: the expected CNR of the workspace at that
     time as the channel model sees it (path loss only, no fading; LOS/NLOS from the true
     obstacle positions at that time against the base station), the obstacles (red discs of
     ``radius_m``), their safety discs (black circles of ``safety.r_safe_m``), their paths so
     far (red dashed), the base station, start (white dot), goal (black dot), the straight
-    reference path (black dashed) and the robot's trajectory so far.
+    reference path (black dashed) and the robot's trajectory so far, with a red cross where
+    it sent data in NLOS. The view always includes the base station.
 ``fig3_timeseries_<scenario>_seed<S>.png`` (paper Fig. 3)
     Transmit power (log scale, P_max drawn; zero power drawn at a floor, said in the
-    legend), buffer length (0 and L_max drawn) and LOS status over time, all variants.
+    legend), rate (commanded, sent, R^P_max), buffer length (0 and L_max drawn) and LOS
+    status over time, all variants on one time axis; each variant's NLOS stretches shaded
+    in its colour on every panel.
 ``fig4_psi_<scenario>_<method>_seed<S>.png`` (paper Fig. 4), only when the runs of one
     method differ in ``buffer.psi_Mbps``: that method's trajectories for every psi on the
     same snapshot panels, over the CNR map of each snapshot time, legend by psi.
