@@ -111,7 +111,8 @@ it already holds is refused; with the tags, only a repeat of the genuine message
 that far.
 
 ## Recording (MCAP)
-`DIR/trace.mcap` has one channel per key (topic = the full key `{p.ROOT}/<run_id>/<topic>`),
+`DIR/trace.mcap` has one channel per topic, named `/{p.ROOT}/<topic>` in every run (the run id
+is in each channel's metadata, `run_id`, and in the `run` metadata record),
 message encoding `json` with a `jsonschema` schema per topic (the fields below: msgpack is
 not an MCAP well-known encoding, JSON is, so Foxglove and the `mcap` Python reader read it
 without a custom decoder). `log_time` and `publish_time` are the simulated time in

@@ -1,4 +1,5 @@
-"""MCAP recording of a run: one channel per key, log_time = simulated time.
+"""MCAP recording of a run: one channel per topic (``/cosim/<topic>``, the same in every
+run; the run id is in the metadata), log_time = simulated time.
 
 Messages travel as msgpack on the bus; in the MCAP file each one is stored as JSON with a
 JSON Schema derived from the protocol's schema, which Foxglove and the ``mcap`` Python
@@ -212,7 +213,7 @@ class Recorder:
         self._writer.add_message(self._channel(topic), log_time=log_time, data=data,
                                  publish_time=log_time, sequence=self._sequence)
         if self._live is not None:
-            self._live.log(p.key(self.run_id, topic), data, log_time)
+            self._live.log(p.trace_topic(topic), data, log_time)
 
     def _write_view(self, produced: dict[str, dict]) -> None:
         log_time = int(round(produced[p.WORLD_STATE]["t_s"] * 1e9)) if p.WORLD_STATE in produced else 0
@@ -247,9 +248,10 @@ class Recorder:
             schema_data = json.dumps(topic_schema(topic)).encode()
             schema_id = self._writer.register_schema(name=topic, encoding="jsonschema", data=schema_data)
             self._channels[topic] = self._writer.register_channel(
-                topic=p.key(self.run_id, topic), message_encoding="json", schema_id=schema_id)
+                topic=p.trace_topic(topic), message_encoding="json", schema_id=schema_id,
+                metadata={"run_id": self.run_id})
             if self._live is not None:
-                self._live.advertise(p.key(self.run_id, topic), topic, "jsonschema", schema_data, "json")
+                self._live.advertise(p.trace_topic(topic), topic, "jsonschema", schema_data, "json")
         return self._channels[topic]
 
     # ------------------------------------------------------------------ API (any thread)
@@ -294,12 +296,17 @@ class Recorder:
 
 def read_messages(path: str | Path, log_time_order: bool = False) -> Iterator[tuple[str, int, dict]]:
     """(key, log_time_ns, message) for every protocol message of a recorded run, in file
-    order (the Foxglove scene and series channels are left out)."""
+    order (the Foxglove scene and series channels are left out). The key is the message's
+    Zenoh key in its run, ``cosim/<run_id>/<topic>`` (the run id from the channel's metadata)."""
     with open(path, "rb") as f:
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
-            if channel.topic.startswith(f"{p.ROOT}/"):
-                yield channel.topic, message.log_time, json.loads(message.data)
+            topic = p.topic_of_trace(channel.topic)
+            if topic is None:
+                continue
+            run_id = channel.metadata.get("run_id")
+            key = p.key(run_id, topic) if run_id else channel.topic
+            yield key, message.log_time, json.loads(message.data)
 
 
 def deterministic_digest(path: str | Path) -> tuple[str, int]:
@@ -309,12 +316,9 @@ def deterministic_digest(path: str | Path) -> tuple[str, int]:
     digest, count = hashlib.sha256(), 0
     with open(path, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            if not channel.topic.startswith(f"{p.ROOT}/"):
+            topic = p.topic_of_trace(channel.topic)
+            if topic is None or p.is_stats(topic):
                 continue   # the Foxglove view is derived from the protocol messages
-            # keys are cosim/<run_id>/<topic>
-            topic = channel.topic.split("/", 2)[2] if channel.topic.count("/") >= 2 else channel.topic
-            if p.is_stats(topic):
-                continue
             for part in (topic.encode(), str(message.log_time).encode(), message.data):
                 digest.update(len(part).to_bytes(8, "little"))
                 digest.update(part)
@@ -397,7 +401,7 @@ def trace_info(path: str | Path) -> dict:
             entry["messages"] += 1
             first = message.log_time if first is None else min(first, message.log_time)
             last = message.log_time if last is None else max(last, message.log_time)
-            if channel.topic.startswith(f"{p.ROOT}/"):
+            if p.topic_of_trace(channel.topic) is not None:
                 steps.add(json.loads(message.data)["step"])
     meta = read_metadata(path)
     resolved = json.loads(meta.get("scenario", {}).get("resolved_json", "null") or "null")

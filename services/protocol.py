@@ -126,6 +126,23 @@ def topic_of(run_id: str, keyexpr: str) -> str:
     return keyexpr[len(prefix):]
 
 
+def trace_topic(topic: str) -> str:
+    """The MCAP channel a topic is recorded on: the same in every run (the run id is in the
+    channel's and the trace's metadata), so a Foxglove layout carries over between runs."""
+    return f"/{ROOT}/{topic}"
+
+
+def topic_of_trace(channel_topic: str) -> str | None:
+    """The protocol topic of an MCAP channel: ``/cosim/<topic>``, or ``cosim/<run>/<topic>``
+    in traces written before the names were stable; None for any other channel (the
+    Foxglove view of orchestrator/scene.py)."""
+    if channel_topic.startswith(f"/{ROOT}/"):
+        return channel_topic[len(ROOT) + 2:]
+    if channel_topic.startswith(f"{ROOT}/") and channel_topic.count("/") >= 2:
+        return channel_topic.split("/", 2)[2]
+    return None
+
+
 def known_topic(run_id: str, keyexpr: str) -> str:
     """The topic of a key, for counting what was refused: a run's topic, or "other key"
     (so that a stranger's made-up keys cannot grow a receiver's counters)."""

@@ -95,7 +95,7 @@ def test_a_websocket_client_sees_the_run_as_the_trace_records_it(short_scenario_
     # The advertised channels are the trace's, with the same schema names and encodings.
     advertised = {c["topic"]: (c["schemaName"], c["encoding"]) for c in viewer.channels.values()}
     assert advertised == schemas
-    assert set(scene.TOPICS) <= set(advertised) and p.key("live", p.WORLD_STATE) in advertised
+    assert set(scene.TOPICS) <= set(advertised) and p.trace_topic(p.WORLD_STATE) in advertised
     # Every message of steps 2..last reached the viewer with the bytes and log time recorded.
     topic_of = {cid: c["topic"] for cid, c in viewer.channels.items()}
     received = {(topic_of[cid], t): data for cid, t, data in viewer.frames}

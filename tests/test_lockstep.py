@@ -214,7 +214,7 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     with open(trace, "rb") as f:             # the official reader, as the file is
         as_left = [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
     left_steps = sorted({json.loads(data)["step"] for topic, _, data in as_left
-                         if topic.startswith("cosim/")})   # the protocol channels (JSON)
+                         if p.topic_of_trace(topic)})   # the protocol channels (JSON)
     assert left_steps and left_steps == list(range(left_steps[-1] + 1))
     assert read_metadata(trace)["scenario"]["toml"] == path.read_text()
     counts = recover(trace, tmp_path / "recovered.mcap")
@@ -224,7 +224,7 @@ def test_killed_orchestrator_trace_is_recovered_and_services_leave(short_scenari
     assert cli.returncode == 0 and f"{counts['messages']} messages" in cli.stdout
     assert list(read_messages(tmp_path / "cli.mcap")) == list(read_messages(tmp_path / "recovered.mcap"))
     msgs = list(read_messages(tmp_path / "recovered.mcap"))   # the protocol's (the view aside)
-    assert len(msgs) == sum(1 for topic, _, _ in as_left if topic.startswith("cosim/"))
+    assert len(msgs) == sum(1 for topic, _, _ in as_left if p.topic_of_trace(topic))
     steps = sorted({m["step"] for _, _, m in msgs})
     assert steps == list(range(steps[-1] + 1))
     assert read_metadata(tmp_path / "recovered.mcap")["scenario"]["toml"] == path.read_text()

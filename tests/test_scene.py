@@ -21,7 +21,7 @@ from orchestrator.scenario import load_scenario
 from services import protocol as p
 from services.channel.model import line_of_sight
 from services.types import Obstacle
-from tests.helpers import REPO
+from tests.helpers import REPO, SCENARIOS
 
 LAYOUT = REPO / "docs" / "foxglove" / "cosim-layout.json"
 
@@ -60,12 +60,12 @@ def test_the_drawn_shadow_is_where_the_channel_says_nlos():
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    from tests.conftest import SHORT_TOML
+    """What `cosim run scenarios/scenario1.toml --seed 2` writes (the whole mission)."""
     root = tmp_path_factory.mktemp("scene")
-    path = root / "short.toml"
-    path.write_text(SHORT_TOML.format(seed=2, method="proposed", duration=2.5))
-    scenario, _ = load_scenario(path)
+    path = SCENARIOS / "scenario1.toml"
+    scenario, _ = load_scenario(path, [("seed", 2)])
     result = Lockstep(scenario, path.read_text(), root / "run", run_id="scene").run()
+    assert result.summary["reached_goal"]
     return scenario, result
 
 
@@ -150,10 +150,10 @@ def test_cosim_trace_info_reports_the_file_and_the_outcome(recorded):
     assert done.returncode == 0, done.stderr
     info = json.loads(done.stdout)
     assert info["steps"] == result.summary["steps"] + 1 and info["run"]["run_id"] == "scene"
-    assert info["scenario"] == {"name": "short", "seed": 2, "method": "proposed"}
+    assert info["scenario"] == {"name": "scenario1", "seed": 2, "method": "proposed"}
     assert info["versions"]["foxglove-sdk"] and info["versions"]["protocol"] == str(p.PROTOCOL_VERSION)
     counts = {c["topic"]: c["messages"] for c in info["channels"]}
-    assert counts["cosim/scene/world/state"] == counts[scene.SCENE] == info["steps"]
+    assert counts["/cosim/world/state"] == counts[scene.SCENE] == info["steps"]
     for key in ("total_energy_J", "motion_energy_J", "lost_Mb", "collisions", "reached_goal", "sent_Mb"):
         assert info["outcome"][key] == result.summary[key], key
     text = subprocess.run([sys.executable, "-m", "cosim.cli", "trace", "info", str(result.trace_path)],
