@@ -85,7 +85,12 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tu
     deadline = time.monotonic() + timeout_s
     refused = 0
     while time.monotonic() < deadline:
-        for reply in session.get(config_key, timeout=1.0):
+        # Every queryable on the key is asked, and every reply kept (no consolidation): a
+        # stranger's queryable cannot shadow the orchestrator's, and each of its replies
+        # is counted.
+        genuine = None
+        for reply in session.get(config_key, timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             payload = reply.ok.payload.to_bytes()
@@ -95,7 +100,9 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tu
             except p.ProtocolError:
                 refused += 1
                 continue
-            return Scenario.from_dict(msgpack.unpackb(payload, raw=False)), refused
+            genuine = genuine or payload
+        if genuine is not None:
+            return Scenario.from_dict(msgpack.unpackb(genuine, raw=False)), refused
         time.sleep(0.05)
     raise TimeoutError(f"no scenario from the orchestrator on {config_key} within "
                        f"{timeout_s:.0f} s" + (f" ({refused} unauthenticated replies refused: is "
