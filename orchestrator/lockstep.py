@@ -11,12 +11,15 @@ One step k, as a newcomer would follow it:
 6. channel: on state + link + safety command, the rate actually sent and its power ->
    ``channel/tx`` (k).
 7. The orchestrator has every message of step k: it writes them to MCAP in that order,
-   flushes, and either ticks k+1 or stops (goal reached, or max_duration_s).
+   with the step's Foxglove view (orchestrator/scene.py), flushes, and either ticks k+1 or
+   stops (goal reached, or max_duration_s).
 
 The orchestrator is the only clock; the services only react to messages of the step. The
-orchestrator's Zenoh session is the router the services connect to (loopback only).
-A service that does not deliver its messages of a step within ``step_timeout_s``, or
-whose liveliness token disappears, ends the run with an error naming it.
+orchestrator's Zenoh session is the router the services connect to (loopback only). Every
+message carries the run's tag and is checked on arrival (services/protocol.py,
+"authenticity"). A service that does not deliver its messages of a step within
+``step_timeout_s`` ends the run as a timeout; one whose process ends (or, started by hand,
+whose last liveliness token goes), as died; either way the error names it.
 """
 
 from __future__ import annotations
