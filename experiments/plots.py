@@ -601,6 +601,19 @@ def figure_timeseries(group: Group, out: Path) -> Path:
     return path
 
 
+#: With runs of very different lengths, the time after the fastest run's end gets at most
+#: this share of Fig. 3's width (compressed), so the fast runs keep the rest.
+TAIL_SHARE = 0.35
+
+
+def time_axis_knee(runs: Sequence[RunTrace]) -> float | None:
+    """Where Fig. 3's time axis starts to be compressed: the fastest run's end, when the
+    time after it would take more than TAIL_SHARE of a linear axis; None otherwise."""
+    shortest = min(r.duration_s for r in runs)
+    longest = max(r.duration_s for r in runs)
+    return shortest if shortest > 0 and (longest - shortest) > TAIL_SHARE * longest else None
+
+
 def draw_timeseries(group: Group):
     """Fig. 3: transmit power, rate (commanded, sent and R^P_max), buffer and LOS over time,
     every run of the group on the same time axis, each run's NLOS spans shaded in its colour
@@ -678,7 +691,22 @@ def draw_timeseries(group: Group):
     ax_l.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax_l.set_xlabel("time (s)")
     ax_l.grid(True, alpha=0.3)
-    ax_l.set_xlim(0.0, max(r.duration_s for r in runs) * 1.01 + sc.dt_s)
+    t_end = max(r.duration_s for r in runs) * 1.01 + sc.dt_s
+    ax_l.set_xlim(0.0, t_end)
+    knee = time_axis_knee(runs)
+    if knee is not None:
+        # Slow runs would squeeze the fast ones into a corner: time runs linearly up to the
+        # fastest run's end and is compressed after it, to TAIL_SHARE of the width.
+        t0 = knee
+        slope = (t_end - t0) / t0 * (1.0 - TAIL_SHARE) / TAIL_SHARE   # > 1: compressed
+        forward = lambda t: np.where(t <= t0, t, t0 + (t - t0) / slope)  # noqa: E731
+        inverse = lambda u: np.where(u <= t0, u, t0 + (u - t0) * slope)  # noqa: E731
+        for ax in (ax_p, ax_r, ax_b, ax_l):
+            ax.set_xscale("function", functions=(forward, inverse))
+            ax.axvline(t0, color="#555555", linestyle=":", linewidth=1.0)
+        ax_l.set_xlim(0.0, t_end)
+        ax_l.set_xlabel(f"time (s); compressed after {t0:.1f} s (dotted line, the fastest run's "
+                        "end) so that the fast runs keep most of the width")
     fig.suptitle(f"{group.name}, seed {group.seed}: transmit power, rate, buffer and LOS over "
                  "time (Fig. 3 style; lines end when a run ends)", fontsize=11)
     return fig

@@ -369,3 +369,34 @@ def test_fig2_merges_coinciding_paths_shows_the_base_station_and_marks_nlos_send
     np.testing.assert_allclose(np.column_stack(marks[0].get_data()), report.xy[[4, 5]])
     assert rows[0][1].split(" (")[0].split(" = ")[0] in axes[0].get_ylabel().replace("\n", " ")
     plt.close(fig)
+
+
+def test_fig3_keeps_the_fast_runs_wide_beside_a_slow_one(traces):
+    """A run three times as long as the others must not squeeze them: the fastest run's end
+    sits at 1 - TAIL_SHARE of the width, and the axis still reads in seconds."""
+    import dataclasses
+    runs = [plots.load_run(t) for t in plots.find_traces(traces / "compare")]
+    slow = runs[1]
+    k = len(slow.t_s)
+    stretch = lambda a: np.concatenate([a, np.repeat(a[-1:], 2 * k)])  # noqa: E731
+    dt = slow.scenario.dt_s
+    runs[1] = dataclasses.replace(
+        slow, t_s=np.concatenate([slow.t_s, slow.t_s[-1] + dt * np.arange(1, 2 * k + 1)]),
+        **{name: stretch(getattr(slow, name)) for name in
+           ("buffer_Mb", "lost_Mb", "los", "tx_power_W", "rate_cmd_Mbps", "rate_sent_Mbps",
+            "rate_max_power_Mbps")},
+        xy=np.concatenate([slow.xy, np.repeat(slow.xy[-1:], 2 * k, axis=0)]))
+    plots.label_runs(runs)
+    group = plots.group_runs(runs)[0]
+    fast_end = min(r.duration_s for r in group.runs)
+    assert plots.time_axis_knee(group.runs) == pytest.approx(fast_end)
+    fig = plots.draw_timeseries(group)
+    ax = fig.axes[3]
+    fig.canvas.draw()
+    x_axes = ax.transAxes.inverted().transform(ax.transData.transform((fast_end, 0.0)))[0]
+    assert x_axes == pytest.approx(1.0 - plots.TAIL_SHARE, abs=0.01)
+    assert ax.get_xlim() == pytest.approx((0.0, max(r.duration_s for r in group.runs) * 1.01 + dt))
+    assert "compressed after" in ax.get_xlabel()
+    plt.close(fig)
+    # Runs of similar length keep a linear axis.
+    assert plots.time_axis_knee([r for r in group.runs if r is not runs[1]] or group.runs[:1]) is None
