@@ -40,6 +40,7 @@ ROOT = "cosim"
 TICK = "orchestrator/tick"
 SHUTDOWN = "orchestrator/shutdown"
 FAULT = "orchestrator/fault"
+CONFIG = "orchestrator/config"       # the queryable of the run's resolved scenario
 DEADLINE = "orchestrator/deadline"   # real-time mode: the step's compute deadline has passed
 ORCHESTRATOR_STATS = "orchestrator/stats"
 WORLD_STATE = "world/state"
@@ -98,13 +99,9 @@ def run_keys(run_id: str) -> str:
     return f"{ROOT}/{check_run_id(run_id)}/**"
 
 
-def config_key_topic() -> str:
-    return "orchestrator/config"
-
-
 def config_key(run_id: str) -> str:
     """Queryable on which the orchestrator serves the run's resolved scenario."""
-    return key(run_id, config_key_topic())
+    return key(run_id, CONFIG)
 
 
 def liveliness_key(run_id: str, service: str) -> str:

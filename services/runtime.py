@@ -219,7 +219,7 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
         component = build_component(name, scenario)
         scheduler = Scheduler(component)
         if refused_replies:   # counted with the run's other refusals (bus/stats, summary)
-            scheduler.rejected[p.config_key_topic()] += refused_replies
+            scheduler.rejected[p.CONFIG] += refused_replies
         inbox = Inbox(gate, set(component.reads) | {p.SHUTDOWN})
 
         def stop(_signum, _frame):

@@ -356,4 +356,4 @@ def test_a_stranger_answering_the_config_query_is_not_believed(clean, tmp_path, 
     attacked, sent, rss = _attacked(clean, tmp_path, _rogue_config, before_start=True)
     _assert_unchanged(clean, attacked, sent, rss)
     refused = attacked.summary["rejected_messages"]
-    assert all(refused[name].get("orchestrator/config", 0) >= 2 for name in p.SERVICES), refused
+    assert all(refused[name].get(p.CONFIG, 0) >= 2 for name in p.SERVICES), refused
