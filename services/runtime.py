@@ -126,7 +126,7 @@ class Inbox:
         self.topics = topics
         self.queue: queue.Queue = queue.Queue(maxsize=self.MAX_QUEUED)
         self._lock = threading.Lock()
-        self.dropped: Counter = Counter()   # topic (or "unknown key") -> count
+        self.dropped: Counter = Counter()   # topic (or "other key": protocol.known_topic) -> count
         self.last_drop = ""
         self._pending_events: set[str] = set()
 
