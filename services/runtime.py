@@ -28,7 +28,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from pathlib import Path
 
 import msgpack
@@ -120,6 +120,11 @@ class Inbox:
     """
 
     MAX_QUEUED = 1000
+    #: Tags of the samples admitted lately. A message's tag covers its key and payload, so a
+    #: repeat of a genuine message (a stranger echoing the bus, even its own echoes, as fast
+    #: as it can) has a tag seen before: dropped here, before it can fill the queue and
+    #: crowd out the genuine messages that follow. ~1,200 steps of a run's messages.
+    RECENT_TAGS = 16384
 
     def __init__(self, gate: p.Gate, topics: set[str]):
         self.gate = gate
@@ -129,6 +134,7 @@ class Inbox:
         self.dropped: Counter = Counter()   # topic (or "other key": protocol.known_topic) -> count
         self.last_drop = ""
         self._pending_events: set[str] = set()
+        self._recent: OrderedDict[bytes, None] = OrderedDict()
 
     def put(self, sample: zenoh.Sample) -> None:
         keyexpr = str(sample.key_expr)
@@ -137,6 +143,12 @@ class Inbox:
             topic, payload = self.gate.admit(keyexpr, sample.payload, tag)
             if topic not in self.topics:
                 raise p.ProtocolError(f"{topic}: not read here")
+            with self._lock:
+                if tag in self._recent:
+                    raise p.ProtocolError(f"{topic}: a repeat of a message already received")
+                self._recent[tag] = None
+                if len(self._recent) > self.RECENT_TAGS:
+                    self._recent.popitem(last=False)
             self.queue.put_nowait((topic, payload))
         except (p.ProtocolError, queue.Full) as exc:
             topic = p.known_topic(self.gate.run_id, keyexpr)
