@@ -13,6 +13,7 @@ import os
 import random
 import threading
 import time
+from collections import deque
 
 import msgpack
 import pytest
@@ -243,22 +244,25 @@ def test_a_replayed_recording_of_another_run_changes_nothing(clean, tmp_path, no
 
 
 def _replay_live(endpoint, stop, sent, _clean, _run):
-    """Each genuine sample of this run, tag and all, put back on the bus at once."""
+    """Each genuine sample of this run, tag and all, put back on the bus at once (and its
+    own echoes too: a session hears what it publishes). The callback only queues: a put
+    from inside a Zenoh callback can block that thread past the run's end."""
     session = _session(endpoint)
-    lock = threading.Lock()
+    heard: deque = deque()
 
     def echo(sample):
-        if sample.attachment is None:
-            return
-        with lock:
-            if len(sent) < 50_000:
-                session.put(str(sample.key_expr), sample.payload.to_bytes(),
-                            attachment=sample.attachment.to_bytes())
-                sent.append(str(sample.key_expr))
+        if sample.attachment is not None:
+            heard.append((str(sample.key_expr), sample.payload.to_bytes(), sample.attachment.to_bytes()))
 
     sub = session.declare_subscriber(f"cosim/{RUN_ID}/**", echo)
     try:
-        stop.wait(120)
+        while not stop.is_set() and len(sent) < 50_000:
+            if not heard:
+                time.sleep(0.0005)
+                continue
+            key, payload, tag = heard.popleft()
+            session.put(key, payload, attachment=tag)
+            sent.append(key)
     finally:
         sub.undeclare()
         _close(session)
