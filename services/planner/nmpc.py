@@ -123,9 +123,12 @@ benchmarks/NOTES.md "Real-time iteration (sqp_rti)")
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -140,6 +143,20 @@ from services.types import Command, Observation
 _LN2 = math.log(2.0)
 _LN10_OVER_10 = math.log(10.0) / 10.0
 _SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is on the segment
+#: The built problems of this process, by problem (_problem_key): a service pool's planner
+#: serves one run after another (orchestrator/pool.py), and a batch's runs of one method
+#: differ in the seed only, which the NLP does not contain. Building costs 0.1-0.4 s.
+_BUILT: "OrderedDict[str, dict]" = OrderedDict()
+_BUILT_MAX = 16   # problems kept (a sweep's grid points are others); oldest dropped first
+_BUILT_ATTRS = ("_lbg", "_ubg", "_cnr_fun", "_solver_cold", "_solver_warm", "_rti_attempts")
+
+
+def _problem_key(scenario: Scenario) -> str:
+    """What the NLP is built from: the whole resolved scenario but its seed and name."""
+    data = {k: v for k, v in scenario.to_dict().items() if k not in ("seed", "name")}
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+
+
 _RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
 
 
@@ -470,7 +487,26 @@ class NmpcPlanner:
 
     # ------------------------------------------------------------------ NLP
     def _build_nlp(self) -> None:
-        """The problem, its row bounds and the solvers for it, once per planner."""
+        """The problem, its row bounds and the solvers for it, once per problem and process
+        (_BUILT): a later planner of the same problem takes the built solvers, with their
+        buffered inputs cleared, so that it starts exactly as a new one would."""
+        key = _problem_key(self.scenario)
+        built = _BUILT.get(key)
+        if built is None:
+            self._build_nlp_now()
+            built = _BUILT[key] = {name: getattr(self, name) for name in _BUILT_ATTRS
+                                   if hasattr(self, name)}
+            while len(_BUILT) > _BUILT_MAX:
+                _BUILT.popitem(last=False)
+            return
+        _BUILT.move_to_end(key)
+        for name, value in built.items():
+            setattr(self, name, value)
+        for call in (self._solver_cold, self._solver_warm,
+                     *(attempt.step for attempt in getattr(self, "_rti_attempts", ()))):
+            call.reset()
+
+    def _build_nlp_now(self) -> None:
         w = ca.SX.sym("w", self.layout.n_w)
         p = ca.SX.sym("p", self.params.n_p)
         problem = self._problem(w, p)

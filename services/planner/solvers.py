@@ -107,6 +107,12 @@ class BufferedCall:
         self._evaluate()
         return {name: array.copy() for name, array in self._outputs.items()}
 
+    def reset(self) -> None:
+        """Every input back to zero, as after construction (a reused solver must not
+        start from its last caller's inputs)."""
+        for array in self._inputs.values():
+            array[:] = 0.0
+
     def stats(self) -> dict:
         return self._buffer.stats()
 
