@@ -91,6 +91,10 @@ def _batch_args(parser: argparse.ArgumentParser, default_methods: list[str]) -> 
                         help=f"methods to run (default: {' '.join(default_methods)})")
     parser.add_argument("--jobs", type=_positive_int, default=None,
                         help="runs in parallel (default: number of cores)")
+    parser.add_argument("--fresh-processes", action="store_true",
+                        help="start new service processes for every run, as `cosim run` does "
+                             "(default: each worker reuses one set of service processes for its "
+                             "runs; the runs' messages are the same either way)")
 
 
 def _overrides(args) -> list[tuple[str, object]]:
@@ -258,7 +262,7 @@ def cmd_compare(args) -> int:
         title_what = (f"{n} random scenarios (experiments/random_scenario.py), "
                       f"{'seeds ' + ','.join(map(str, seeds)) if seeds else 'one seed each'}")
     results = _run_batch("compare", specs, out, _Progress(len(specs), f"compare {name}"),
-                         jobs=args.jobs)
+                         jobs=args.jobs, reuse_services=not args.fresh_processes)
     if isinstance(results, int):
         return results
     agg = compare.aggregate(results, methods=args.methods)
@@ -307,7 +311,8 @@ def cmd_sweep(args) -> int:
         return EXIT_BAD_INPUT
     specs = sweep.plan(args.scenario, grid, args.methods, args.seeds, out, extra=overrides)
     results = _run_batch("sweep", specs, out, _Progress(len(specs), f"sweep {scenario.name}"),
-                         jobs=args.jobs, cluster=args.cluster)
+                         jobs=args.jobs, cluster=args.cluster,
+                         reuse_services=not args.fresh_processes)
     if isinstance(results, int):
         return results
     path = sweep.write_csv(out / "sweep.csv", [k for k, _ in grid], results)

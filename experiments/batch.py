@@ -8,16 +8,22 @@ compare or sweep resumes where it stopped; a run that failed, or one from other 
 run again. summary.json is written last and atomically, so a half-finished run never looks
 finished.
 
-Each run is a full multi-process ``cosim run`` (its own run id, its own free port), so
-concurrent runs never share a Zenoh key. Runs execute in a local process pool, or on an
-existing Dask distributed cluster (``cluster="tcp://HOST:8786"``) whose workers have this
-package installed.
+Each run is a full multi-process run with its own run id (its own keys) and its own
+secret, so concurrent runs never share a Zenoh key. A worker keeps one service pool
+(orchestrator/pool.py): the same four service processes serve its runs one after another,
+each run with fresh components, and a run that fails takes the pool's processes with it
+(``reuse_services=False``: fresh processes for every run, as ``cosim run`` starts them).
+Runs execute in a local process pool, or on an existing Dask distributed cluster
+(``cluster="tcp://HOST:8786"``) whose workers have this package installed.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
+import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import threading
@@ -75,6 +81,9 @@ class RunSpec:
     overrides: tuple[tuple[str, object], ...]
     out_dir: str
     labels: dict = field(default_factory=dict, hash=False, compare=False)
+    #: offline_optimum: the directory of the batch's proposed run of the same scenario and
+    #: seed, whose targets it takes if that run has finished (else it runs it in-process).
+    targets_from: str = field(default="", hash=False, compare=False)
 
 
 def _finished_summary(summary_path: Path, key: str) -> dict | None:
@@ -92,7 +101,23 @@ def finished_on_disk(spec: RunSpec, version: str) -> dict | None:
     return _finished_summary(Path(spec.out_dir) / "summary.json", run_key(resolved, version))
 
 
-def run_one(spec: RunSpec, version: str) -> dict:
+_POOLS = threading.local()   # a worker's service pool, per thread (a Dask worker has several)
+
+
+def service_pool():
+    """This worker thread's service pool, started on its first run and closed when the
+    worker process ends (its services also leave on their own when it is gone)."""
+    pool = getattr(_POOLS, "pool", None)
+    if pool is None:
+        from orchestrator.pool import ServicePool
+        pool = _POOLS.pool = ServicePool()
+        atexit.register(pool.close)
+        # A multiprocessing worker leaves through os._exit, past atexit: its finalizers run.
+        multiprocessing.util.Finalize(pool, pool.close, exitpriority=10)
+    return pool
+
+
+def run_one(spec: RunSpec, version: str, reuse_services: bool = True) -> dict:
     """Run (or reuse) one run; returns its summary with labels, run_key and status.
 
     Top-level and picklable: it runs in a pool process or on a Dask worker.
@@ -107,10 +132,13 @@ def run_one(spec: RunSpec, version: str) -> dict:
         return {**done, "reused": True}
     text = Path(spec.scenario_path).read_text(encoding="utf-8")
     started = time.monotonic()
+    scenario = _with_batch_targets(scenario, spec, version)
     base = {**spec.labels, "run_key": key, "code_version": version, "out_dir": str(out),
             "overrides": {k: v for k, v in spec.overrides}}
     try:
-        result = Lockstep(scenario, text, out, summary_fields={**base, "status": "ok"}).run()
+        pool = service_pool() if reuse_services else None
+        result = Lockstep(scenario, text, out, summary_fields={**base, "status": "ok"},
+                          pool=pool).run()
         summary = {**result.summary, **base, "status": "ok"}
     except RunInterrupted:
         raise   # Ctrl-C: stop the batch, do not go on with the next run
@@ -123,6 +151,21 @@ def run_one(spec: RunSpec, version: str) -> dict:
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     os.replace(tmp, summary_path)
     return {**summary, "reused": False}
+
+
+def _with_batch_targets(scenario, spec: RunSpec, version: str):
+    """An offline_optimum run takes its targets from the batch's finished proposed run of
+    the same scenario and seed (identified by its run key), instead of repeating that run."""
+    from orchestrator.offline_targets import needs_targets, with_targets_of
+    if not (needs_targets(scenario) and spec.targets_from):
+        return scenario
+    _twin, twin_resolved = load_scenario(spec.scenario_path,
+                                         (*spec.overrides, ("planner.method", "proposed")))
+    twin = _finished_summary(Path(spec.targets_from) / "summary.json",
+                             run_key(twin_resolved, version))
+    if twin is None or not twin.get("reached_goal"):
+        return scenario   # not run (yet), or no arrival to match: the run says why itself
+    return with_targets_of(scenario, twin)
 
 
 class BatchInterrupted(Exception):
@@ -191,8 +234,10 @@ def _stop_workers(pool: ProcessPoolExecutor, grace_s: float = 15.0) -> None:
 
 
 def execute(specs: Sequence[RunSpec], jobs: int | None = None, cluster: str | None = None,
-            on_done: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run every spec; results in the order of ``specs``.
+            on_done: Callable[[dict], None] | None = None,
+            reuse_services: bool = True) -> list[dict]:
+    """Run every spec; results in the order of ``specs``. ``reuse_services``: each worker
+    serves its runs with one service pool (False: new service processes for every run).
 
     SIGINT/SIGTERM stop the batch: the runs in progress are ended cleanly (their traces
     closed), no worker process is left, and BatchInterrupted carries the finished runs."""
@@ -207,19 +252,20 @@ def execute(specs: Sequence[RunSpec], jobs: int | None = None, cluster: str | No
     with _StopOnSignal():
         try:
             if cluster:
-                _execute_on_cluster(specs, version, cluster, finished)
+                _execute_on_cluster(specs, version, cluster, finished, reuse_services)
             else:
-                _execute_locally(specs, version, max(1, jobs or os.cpu_count() or 1), finished)
+                _execute_locally(specs, version, max(1, jobs or os.cpu_count() or 1), finished,
+                                 reuse_services)
         except _StopOnSignal.Signal as stop:
             raise BatchInterrupted(str(stop), [r for r in results if r is not None],
                                    len(specs)) from None
     return results  # type: ignore[return-value]
 
 
-def _execute_on_cluster(specs, version, cluster, finished) -> None:
+def _execute_on_cluster(specs, version, cluster, finished, reuse_services) -> None:
     from dask.distributed import Client, as_completed
     with Client(cluster) as client:
-        futures = {client.submit(run_one, spec, version, pure=False): i
+        futures = {client.submit(run_one, spec, version, reuse_services, pure=False): i
                    for i, spec in enumerate(specs)}
         try:
             for fut in as_completed(futures):
@@ -229,15 +275,18 @@ def _execute_on_cluster(specs, version, cluster, finished) -> None:
             raise
 
 
-def _execute_locally(specs, version, jobs, finished) -> None:
+def _execute_locally(specs, version, jobs, finished, reuse_services) -> None:
     from orchestrator.lockstep import RunInterrupted
-    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
+    # Spawned, not forked: a fork of a process that has a Zenoh session (a test runner, a
+    # notebook) copies its runtime without the runtime's threads, and the child's Zenoh hangs.
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init,
+                               mp_context=multiprocessing.get_context("spawn"))
     try:
         pending: dict[Future, int] = {}
         todo: Iterable[int] = iter(range(len(specs)))
         # Submit lazily, at most `jobs` at a time, so that an interrupt leaves no queue behind.
         for i in todo:
-            pending[pool.submit(run_one, specs[i], version)] = i
+            pending[pool.submit(run_one, specs[i], version, reuse_services)] = i
             if len(pending) >= jobs:
                 break
         while pending:
@@ -251,7 +300,7 @@ def _execute_locally(specs, version, jobs, finished) -> None:
                 finished(i, result)
                 nxt = next(todo, None)
                 if nxt is not None:
-                    pending[pool.submit(run_one, specs[nxt], version)] = nxt
+                    pending[pool.submit(run_one, specs[nxt], version, reuse_services)] = nxt
     except _StopOnSignal.Signal:
         _stop_workers(pool)
         # A run that was already closing completes; its result may never reach its future

@@ -69,13 +69,15 @@ def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[
             for seed in seeds:
                 runs = out / "runs" / label if label else out / "runs"
                 run_dir = runs / f"{method}-{policy}-s{seed}"
+                twin_dir = runs / f"proposed-{policy}-s{seed}"   # offline_optimum's targets
                 specs.append(RunSpec(
                     scenario_path=str(scenario_path),
                     overrides=(*extra, ("planner.method", method), ("channel.power_policy", policy),
                                ("seed", seed)),
                     out_dir=str(run_dir),
                     labels={"method": method, "power_policy": policy, "seed": seed,
-                            **({"family": label} if label else {})}))
+                            **({"family": label} if label else {})},
+                    targets_from=str(twin_dir) if method == "offline_optimum" else ""))
     return specs
 
 

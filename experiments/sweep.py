@@ -55,7 +55,9 @@ def plan(scenario_path: str, grid: Sequence[tuple[str, list]], methods: Sequence
                     scenario_path=str(scenario_path),
                     overrides=(*extra, *point.items(), ("planner.method", method), ("seed", seed)),
                     out_dir=str(out / "runs" / point_dir / f"{method}-s{seed}"),
-                    labels={"method": method, "seed": seed, "grid": point}))
+                    labels={"method": method, "seed": seed, "grid": point},
+                    targets_from=str(out / "runs" / point_dir / f"proposed-s{seed}")
+                    if method == "offline_optimum" else ""))
     return specs
 
 

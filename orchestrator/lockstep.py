@@ -40,7 +40,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import msgpack
 import zenoh
@@ -52,6 +52,9 @@ from services import dataflow, threads
 from services import protocol as p
 from services.runtime import Inbox, read_secret, write_secret_file, zenoh_config
 from services.settings import Scenario
+
+if TYPE_CHECKING:
+    from orchestrator.pool import ServicePool
 
 
 TOKEN_GONE = "__token_gone__"   # inbox event: a service's liveliness token was withdrawn
@@ -168,7 +171,7 @@ class Lockstep:
                  progress: Callable[[int, dict], None] | None = None,
                  spawn_services: bool = True, zenoh_config_file: str | None = None,
                  secret_file: str | Path | None = None, summary_fields: dict | None = None,
-                 live_port: int | None = None):
+                 live_port: int | None = None, pool: "ServicePool | None" = None):
         try:   # offline_optimum: its targets come from the proposed run (recorded with the run)
             self.scenario = with_offline_targets(scenario)
         except ValueError as exc:
@@ -182,6 +185,11 @@ class Lockstep:
         # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
         self.spawn_services = spawn_services
         self.zenoh_config_file = zenoh_config_file
+        # A batch's service pool (orchestrator/pool.py): its router session and its service
+        # processes serve this run and the next; None: this run starts and stops its own.
+        self.pool = pool
+        if pool is not None and (not spawn_services or zenoh_config_file or port):
+            raise ValueError("a pooled run uses the pool's services, session and port")
         # cosim run --live: serve the trace's channels over Foxglove's WebSocket protocol.
         self.live_port = live_port
         self.live = None
@@ -208,6 +216,7 @@ class Lockstep:
         self._last_record_ms = 0.0
         self._recorder: Recorder | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list = []   # this run's Zenoh entities, undeclared when it ends
         # Real-time mode: the clock's origin, steps whose planner answer is late (-> when the
         # deadline passed), and late answers waiting to be recorded (topic, message, lateness).
         self._t_start: float | None = None
@@ -233,6 +242,11 @@ class Lockstep:
             raise RunError(f"the run's secret: {exc}", service="orchestrator", kind="startup") from None
 
     def _start_services(self, endpoint: str) -> None:
+        if self.pool is not None:
+            self.pool.assign(self.run_id, self.secret, self.out_dir / "logs",
+                             self.scenario.orchestrator.startup_timeout_s)
+            self.procs = dict(self.pool.procs)
+            return
         env = threads.single_threaded_env()
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
@@ -275,12 +289,18 @@ class Lockstep:
                         + (f"; last lines of logs/{name}.log:\n{tail}" if tail else ""),
                         service=name, step=step, kind="died")
 
-    def _stop_services(self, session: zenoh.Session | None) -> None:
+    def _stop_services(self, session: zenoh.Session | None, failed: bool = False) -> None:
         if session is not None:
             try:
                 self._publish(session, p.SHUTDOWN, p.make(p.SHUTDOWN, 0, 0.0, {"reason": "run ended"}))
             except Exception:  # noqa: BLE001 - shutting down regardless
                 pass
+        if self.pool is not None:
+            # A pooled service ends the run on the shutdown and waits for the next one; after
+            # a failed run the pool's processes go (nothing of that run may reach the next).
+            if failed:
+                self.pool.discard()
+            return
         for proc in self.procs.values():
             if proc.poll() is None:
                 # A stopped (SIGSTOP) process would not act on SIGTERM until continued.
@@ -325,28 +345,29 @@ class Lockstep:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for stale in ("summary.json", "fault.json"):
             (self.out_dir / stale).unlink(missing_ok=True)
-        listen = self._listen_endpoints()
+        listen = [self.pool.endpoint] if self.pool is not None else self._listen_endpoints()
         endpoint = ", ".join(listen)
         inbox = self.inbox = Inbox(self.gate, set(p.SCHEMAS))
         session = recorder = None
         builder = metrics.SummaryBuilder(sc)   # the summary, step by step (no message kept)
         trace_path = self.out_dir / "trace.mcap"
         fault: RunError | None = None
+        failed = False   # ended by anything else (an interrupt, a bug)
         try:
-            session = self._session = zenoh.open(
+            session = self._session = self.pool.session if self.pool is not None else zenoh.open(
                 zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
             config_key = p.config_key(self.run_id)
             config_tag = p.seal(self.secret, config_key, config_payload)
-            queryable = session.declare_queryable(
-                config_key, lambda q: q.reply(config_key, config_payload, attachment=config_tag))
-            subscriber = session.declare_subscriber(p.run_keys(self.run_id), inbox.put)
+            self._declared.append(session.declare_queryable(
+                config_key, lambda q: q.reply(config_key, config_payload, attachment=config_tag)))
+            self._declared.append(session.declare_subscriber(p.run_keys(self.run_id), inbox.put))
             # A withdrawn service token is a hint, not proof (anyone can declare one on the
             # key and withdraw it): _token_gone checks the process, or asks the router.
-            liveliness = session.liveliness().declare_subscriber(
-                p.liveliness_prefix(self.run_id), self._on_token)
-            orchestrator_token = session.liveliness().declare_token(
-                p.liveliness_key(self.run_id, "orchestrator"))
+            self._declared.append(session.liveliness().declare_subscriber(
+                p.liveliness_prefix(self.run_id), self._on_token))
+            self._declared.append(session.liveliness().declare_token(
+                p.liveliness_key(self.run_id, "orchestrator")))
             if self.live_port is not None:
                 from orchestrator.live import LiveView
                 try:
@@ -392,20 +413,23 @@ class Lockstep:
                     self.progress(step, produced)
                 if metrics.at_goal(sc, produced[p.WORLD_STATE]):
                     break
-            del queryable, subscriber, liveliness, orchestrator_token
         except RunError as exc:
             fault = exc
+            raise
+        except BaseException:
+            failed = True
             raise
         finally:
             self.closing = True
             if fault is not None:
                 self._record_fault(session, recorder, fault)
-            self._stop_services(session)
+            self._stop_services(session, failed=failed or fault is not None)
             try:
                 if recorder is not None:
                     recorder.close()
             finally:   # a failed write must not leave the session (and this process) hanging
-                if session is not None:
+                self._undeclare()
+                if session is not None and self.pool is None:
                     session.close()
                 if self.live is not None:
                     self.live.close()
@@ -450,8 +474,18 @@ class Lockstep:
         if pub is None:
             pub = self._publishers[topic] = session.declare_publisher(
                 p.key(self.run_id, topic), encoding=zenoh.Encoding(p.ENCODING))
+            self._declared.append(pub)
         payload = p.encode(message)
         pub.put(payload, attachment=self.gate.tag(topic, payload))
+
+    def _undeclare(self) -> None:
+        """The run's publishers, subscribers, queryable and token (a pool's session lives on)."""
+        declared, self._declared, self._publishers = self._declared, [], {}
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - a closing session may have dropped it
+                pass
 
     def _listen_endpoints(self) -> list[str]:
         """Where the router listens: loopback on a free (or the given) port by default; with

@@ -25,8 +25,18 @@ def with_offline_targets(scenario: Scenario) -> Scenario:
     if not needs_targets(scenario):
         return scenario
     from orchestrator.inprocess import run_inprocess
-    proposed = scenario.replace(planner=dataclasses.replace(scenario.planner, method="proposed"))
-    summary = run_inprocess(proposed).summary
+    return with_targets_of(scenario, run_inprocess(proposed_twin(scenario)).summary)
+
+
+def proposed_twin(scenario: Scenario) -> Scenario:
+    """The proposed method's run whose targets an offline_optimum run takes."""
+    return scenario.replace(planner=dataclasses.replace(scenario.planner, method="proposed"))
+
+
+def with_targets_of(scenario: Scenario, summary: dict) -> Scenario:
+    """``scenario`` with the targets of the proposed run that ``summary`` describes (a batch
+    passes the summary of its own proposed run of the same scenario and seed: the lockstep
+    runs are deterministic, so it is the run that would be repeated in-process)."""
     if not summary["reached_goal"]:
         raise ValueError(f"offline_optimum: the proposed method's run did not reach the goal "
                          f"within max_duration_s = {scenario.max_duration_s} s, so there is no "

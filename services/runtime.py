@@ -221,29 +221,111 @@ def orchestrator_present(session: zenoh.Session, run_id: str) -> bool:
         return False
 
 
+class _Stop:
+    """SIGTERM/SIGINT to a service: the run in progress ends at its next message (its inbox
+    is told); between the runs of a pool, the process leaves at once."""
+
+    def __init__(self):
+        self.requested = False
+        self.inbox: Inbox | None = None
+
+    def install(self) -> None:
+        signal.signal(signal.SIGTERM, self._handle)
+        signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, _signum, _frame):
+        self.requested = True
+        if self.inbox is None:
+            raise SystemExit(0)   # idle between runs: nothing to finish
+        self.inbox.notify(_STOP, b"signal")
+
+
 def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float,
           secret: bytes, parent_pid: int | None = None, config_file: str | None = None) -> int:
-    gate = p.Gate(run_id, secret)
+    """Serve one run, in a session of its own."""
+    stop = _Stop()
+    stop.install()
     session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
                                       config_file=config_file))
     try:
-        scenario, refused_replies = fetch_scenario(session, gate, startup_timeout_s)
-        component = build_component(name, scenario)
-        scheduler = Scheduler(component)
-        if refused_replies:   # counted with the run's other refusals (bus/stats, summary)
-            scheduler.rejected[p.CONFIG] += refused_replies
-        inbox = Inbox(gate, set(component.reads) | {p.SHUTDOWN})
+        serve_run(session, name, run_id, secret, startup_timeout_s, stop, parent_pid)
+        return 0
+    finally:
+        session.close()
 
-        def stop(_signum, _frame):
-            inbox.notify(_STOP, b"signal")
 
-        signal.signal(signal.SIGTERM, stop)
-        signal.signal(signal.SIGINT, stop)
-        subscribers = [session.declare_subscriber(p.key(run_id, topic), inbox.put)
-                       for topic in sorted(inbox.topics)]
+def serve_pool(name: str, endpoint: str, parent_pid: int | None = None) -> int:
+    """Serve one run after another in one process and one Zenoh session (a batch's service
+    pool, orchestrator/pool.py): what the process-per-run set-up pays for every run (a
+    Python process, its imports, a session) is paid once.
+
+    Each run is assigned by one line on stdin, from the orchestrator that started us (the
+    pipe is the only channel that carries a run's secret):
+    ``{"run_id": ..., "secret": hex, "log": path, "startup_timeout_s": s}``. The process
+    writes that run's output (its own and the solvers' C-level prints) to ``log``, builds
+    fresh components from the run's scenario and serves it as a process-per-run service
+    would (serve_run): nothing of one run's state reaches the next. End of stdin (the
+    orchestrator closed the pool, or died) ends the process; so does an error in a run,
+    which the pool answers with fresh processes for the next one.
+    """
+    stop = _Stop()
+    stop.install()
+    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        while not stop.requested:
+            line = sys.stdin.readline()
+            if not line:
+                return 0   # the pool is closed (or its orchestrator gone)
+            try:
+                assignment = json.loads(line)
+                run_id = p.check_run_id(assignment["run_id"])
+                secret = p.secret_of_text(assignment["secret"], "the pool's assignment")
+                log, wait_s = str(assignment["log"]), float(assignment["startup_timeout_s"])
+            except (ValueError, KeyError, TypeError, p.ProtocolError) as exc:
+                print(f"{name}: malformed run assignment on stdin ({exc}); leaving", file=sys.stderr)
+                return 1
+            _redirect_output(log)
+            serve_run(session, name, run_id, secret, wait_s, stop, parent_pid)
+        return 0
+    finally:
+        session.close()
+
+
+def _redirect_output(path: str) -> None:
+    """This process's stdout and stderr, C level included (Ipopt prints there), to ``path``
+    (appended: the pool created it empty, and a process it has just started may have
+    written there already)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def serve_run(session: zenoh.Session, name: str, run_id: str, secret: bytes,
+              startup_timeout_s: float, stop: _Stop, parent_pid: int | None = None) -> None:
+    """One run on an open session: fetch its scenario, build the component, serve it until
+    the run ends, and undeclare everything it declared (the session may serve another run)."""
+    gate = p.Gate(run_id, secret)
+    scenario, refused_replies = fetch_scenario(session, gate, startup_timeout_s)
+    component = build_component(name, scenario)
+    scheduler = Scheduler(component)
+    if refused_replies:   # counted with the run's other refusals (bus/stats, summary)
+        scheduler.rejected[p.CONFIG] += refused_replies
+    inbox = Inbox(gate, set(component.reads) | {p.SHUTDOWN})
+    stop.inbox = inbox
+    if stop.requested:   # a signal while the component was being built
+        stop.inbox = None
+        return
+    declared: list = []
+    try:
+        declared += [session.declare_subscriber(p.key(run_id, topic), inbox.put)
+                     for topic in sorted(inbox.topics)]
         encoding = zenoh.Encoding(p.ENCODING)
         publishers = {topic: session.declare_publisher(p.key(run_id, topic), encoding=encoding)
                       for topic in (*component.writes, p.ready(name))}
+        declared += publishers.values()
 
         def publish(topic: str, message: dict) -> None:
             payload = p.encode(message)
@@ -251,65 +333,73 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
 
         # Leave when the orchestrator is gone (killed, or its host lost): its liveliness
         # token disappears, and nobody else will ever tick this run again.
-        watch = session.liveliness().declare_subscriber(
+        declared.append(session.liveliness().declare_subscriber(
             p.liveliness_key(run_id, "orchestrator"),
             lambda s: inbox.notify(TOKEN_GONE, once=True)
-            if s.kind == zenoh.SampleKind.DELETE else None)
-        token = session.liveliness().declare_token(p.liveliness_key(run_id, name))
+            if s.kind == zenoh.SampleKind.DELETE else None))
+        declared.append(session.liveliness().declare_token(p.liveliness_key(run_id, name)))
         # Subscribed: say so, authenticated (the orchestrator starts on these, not on tokens).
         publish(p.ready(name), p.make(p.ready(name), 0, 0.0, {"service": name, "pid": os.getpid()}))
-        silence_s = liveness_timeout_s(scenario)
-        last_input: float | None = None   # when the last accepted input arrived (run started)
-        while True:
-            try:
-                topic, payload = inbox.queue.get(timeout=0.5)
-            except queue.Empty:
-                # Started by an orchestrator that has died (SIGKILL): we were re-parented.
-                if parent_pid is not None and os.getppid() != parent_pid:
-                    print(f"{name}: orchestrator (pid {parent_pid}) is gone; leaving", file=sys.stderr)
-                    break
-                # A frozen (SIGSTOP) or cut-off orchestrator keeps its token and its pid:
-                # a run that has started and then stays silent this long is over.
-                if last_input is not None and time.monotonic() - last_input > silence_s:
-                    print(f"{name}: no input for {silence_s:g} s (the orchestrator is frozen or "
-                          "unreachable); leaving", file=sys.stderr)
-                    break
-                continue
-            if topic == TOKEN_GONE:
-                inbox.handled(TOKEN_GONE)
-                if orchestrator_present(session, run_id):
-                    scheduler.reject("alive/orchestrator", "a token withdrawn; the orchestrator's is there")
-                    continue
-                print(f"{name}: the orchestrator's liveliness token is gone; leaving", file=sys.stderr)
-                break
-            if topic == _STOP:
-                break
-            if topic == p.SHUTDOWN:
-                # Only a well-formed, authenticated shutdown ends the service.
-                try:
-                    p.decode(p.SHUTDOWN, payload)
-                    break
-                except p.ProtocolError as exc:
-                    scheduler.reject(p.SHUTDOWN, str(exc))
-                    continue
-            scheduler.dropped = inbox.counts()
-            rejected_before = sum(scheduler.rejected.values())
-            for out_topic, out_message in scheduler.offer_bytes(topic, payload):
-                publish(out_topic, out_message)
-            if sum(scheduler.rejected.values()) == rejected_before:   # a stranger's junk is no sign of life
-                last_input = time.monotonic()
+        _serve_loop(session, name, run_id, inbox, scheduler, publish,
+                    liveness_timeout_s(scenario), parent_pid)
         dropped = inbox.counts()
         if scheduler.rejected or dropped:
             print(f"{name}: rejected messages per topic: {dict(scheduler.rejected)}, dropped "
                   f"at the gate: {dict(dropped)} (last: {scheduler.last_rejection or inbox.last_drop})",
                   file=sys.stderr)
-        token.undeclare()
-        watch.undeclare()
-        for sub in subscribers:
-            sub.undeclare()
-        return 0
     finally:
-        session.close()
+        stop.inbox = None
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                pass
+        sys.stdout.flush()
+        sys.stderr.flush()
+
+
+def _serve_loop(session, name, run_id, inbox, scheduler, publish, silence_s, parent_pid) -> None:
+    """Until the run ends: take each admitted sample, let the scheduler fire what is ready,
+    publish its outputs."""
+    last_input: float | None = None   # when the last accepted input arrived (run started)
+    while True:
+        try:
+            topic, payload = inbox.queue.get(timeout=0.5)
+        except queue.Empty:
+            # Started by an orchestrator that has died (SIGKILL): we were re-parented.
+            if parent_pid is not None and os.getppid() != parent_pid:
+                print(f"{name}: orchestrator (pid {parent_pid}) is gone; leaving", file=sys.stderr)
+                return
+            # A frozen (SIGSTOP) or cut-off orchestrator keeps its token and its pid:
+            # a run that has started and then stays silent this long is over.
+            if last_input is not None and time.monotonic() - last_input > silence_s:
+                print(f"{name}: no input for {silence_s:g} s (the orchestrator is frozen or "
+                      "unreachable); leaving", file=sys.stderr)
+                return
+            continue
+        if topic == TOKEN_GONE:
+            inbox.handled(TOKEN_GONE)
+            if orchestrator_present(session, run_id):
+                scheduler.reject("alive/orchestrator", "a token withdrawn; the orchestrator's is there")
+                continue
+            print(f"{name}: the orchestrator's liveliness token is gone; leaving", file=sys.stderr)
+            return
+        if topic == _STOP:
+            return
+        if topic == p.SHUTDOWN:
+            # Only a well-formed, authenticated shutdown ends the service.
+            try:
+                p.decode(p.SHUTDOWN, payload)
+                return
+            except p.ProtocolError as exc:
+                scheduler.reject(p.SHUTDOWN, str(exc))
+                continue
+        scheduler.dropped = inbox.counts()
+        rejected_before = sum(scheduler.rejected.values())
+        for out_topic, out_message in scheduler.offer_bytes(topic, payload):
+            publish(out_topic, out_message)
+        if sum(scheduler.rejected.values()) == rejected_before:   # a stranger's junk is no sign of life
+            last_input = time.monotonic()
 
 
 def main(name: str, argv: list[str] | None = None) -> int:
@@ -318,7 +408,8 @@ def main(name: str, argv: list[str] | None = None) -> int:
         prog=f"cosim service {name}",
         description=f"Serve the {name} component of one run over Zenoh (normally started by "
                     "`cosim run`; start it by hand to debug or to run it on another host).")
-    parser.add_argument("--run-id", required=True, help="the run's id (keys cosim/<run-id>/...)")
+    parser.add_argument("--run-id", help="the run's id (keys cosim/<run-id>/...); required "
+                                          "unless --pool")
     parser.add_argument("--endpoint",
                         help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447 "
                              "(required unless --zenoh-config names one)")
@@ -339,8 +430,18 @@ def main(name: str, argv: list[str] | None = None) -> int:
     secret.add_argument("--secret-stdin", action="store_true",
                         help="read the run's secret from the first line of stdin (how "
                              "`cosim run` starts its services)")
+    parser.add_argument("--pool", action="store_true",
+                        help="serve one run after another, each assigned by a line on stdin "
+                             "(how a batch's service pool starts its services: "
+                             "orchestrator/pool.py); implies neither --run-id nor a secret")
     args = parser.parse_args(argv)
     try:
+        if args.pool:
+            if not args.endpoint:
+                parser.error("--pool needs --endpoint")
+            return serve_pool(name, args.endpoint, args.parent_pid)
+        if not args.run_id:
+            parser.error("--run-id is required (or --pool)")
         p.check_run_id(args.run_id)
         if not args.endpoint and not args.zenoh_config:
             parser.error("--endpoint is required without --zenoh-config")

@@ -100,7 +100,10 @@ def no_leftover_processes():
     """Fails the test if it leaves a child process of the test runner alive."""
     before = set(_children_of(os.getpid()))
     yield
-    left = [pid for pid in _children_of(os.getpid()) if pid not in before]
+    # multiprocessing's resource tracker: one per test runner, started by the first spawned
+    # worker pool (experiments/batch.py) and meant to live as long as the runner.
+    left = [pid for pid in _children_of(os.getpid()) if pid not in before
+            and "multiprocessing.resource_tracker" not in command_line(pid)]
     names = {pid: command_line(pid) for pid in left}
     for pid in left:
         try:
@@ -125,7 +128,7 @@ def pytest_runtest_makereport(item, call):
 # Tests that start OS processes (services, a `cosim` command, a Dask cluster): slower, and
 # what `pytest -m "not process"` leaves out for a quick run of the unit tests.
 PROCESS_MODULES = {"test_lockstep", "test_faults", "test_deploy", "test_batch_interrupt",
-                   "test_cli_input", "test_hostile_bus", "test_memory", "test_live"}
+                   "test_cli_input", "test_hostile_bus", "test_memory", "test_live", "test_pool"}
 PROCESS_FIXTURES = {"no_leftover_processes", "traces"}   # traces: test_plots' recorded runs
 
 

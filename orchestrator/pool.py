@@ -1,0 +1,136 @@
+"""Service processes that outlive a run: a batch's pool.
+
+A process-per-run ``cosim run`` pays, for every run, four Python processes with their
+imports (CasADi, Clarabel, scipy, Zenoh), four Zenoh sessions and the orchestrator's
+router session: about 1 s of a 3-13 s run on this machine (benchmarks/NOTES.md "Service
+pool"). A batch (``cosim compare``, ``cosim sweep``, a Dask worker) runs many runs in a row
+in one worker, so it keeps one ``ServicePool``: the router session and the four service
+processes (``python -m services.NAME --pool``) stay up, and each run is *assigned* to them
+by one line on each service's stdin with the run's id, its secret and its log file
+(services/runtime.py, ``serve_pool``). A service then fetches the run's scenario, builds
+fresh components for it and serves it exactly as a process-per-run service does, so a
+run's messages are bit-identical to a process-per-run run of the same scenario and seed
+(tests/test_pool.py).
+
+Isolation: a run that ends in any fault (a service died or timed out, an interrupt, a
+fault the orchestrator raised) costs the pool its processes: they are stopped, and the
+next run starts fresh ones, so whatever a failed run left behind in a process cannot
+reach the next run. Every run keeps its own run id (its own keys) and its own secret.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from services import protocol as p
+from services import threads
+from services.runtime import zenoh_config
+
+
+class ServicePool:
+    """The router session and the service processes a batch reuses run after run.
+
+    Use as a context manager (or call ``close``)::
+
+        with ServicePool() as pool:
+            for scenario in scenarios:
+                Lockstep(scenario, text, out_dir, pool=pool).run()
+    """
+
+    def __init__(self, port: int | None = None):
+        from orchestrator.lockstep import free_port
+        self.endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.runs = 0          # runs assigned to the current processes
+        self.generations = 0   # how many times processes were (re)started
+        self.closed = False
+
+    def __enter__(self) -> "ServicePool":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    def _start(self, logs: Path) -> None:
+        env = threads.single_threaded_env()
+        for name in p.SERVICES:
+            # Until its first assignment a process writes (imports, session) to the log of
+            # the run it is started for; from then on to each run's own log.
+            with open(logs / f"{name}.log", "ab") as log:
+                self.procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", f"services.{name}", "--pool", "--endpoint",
+                     self.endpoint, "--parent-pid", str(os.getpid())],
+                    stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=env, text=True)
+        self.runs = 0
+        self.generations += 1
+
+    def assign(self, run_id: str, secret: bytes, logs: Path, startup_timeout_s: float) -> None:
+        """Hand the next run to the services (starting them first if there are none): each
+        reads the line once its previous run is over, then logs to ``logs/<name>.log``."""
+        logs.mkdir(parents=True, exist_ok=True)
+        for name in p.SERVICES:   # the run's logs start empty; the service appends to its own
+            (logs / f"{name}.log").write_bytes(b"")
+        if not self.procs or any(proc.poll() is not None for proc in self.procs.values()):
+            self.discard()
+            self._start(logs)
+        for name, proc in self.procs.items():
+            line = json.dumps({"run_id": run_id, "secret": p.secret_text(secret).strip(),
+                               "log": str((logs / f"{name}.log").resolve()),
+                               "startup_timeout_s": startup_timeout_s})
+            try:
+                proc.stdin.write(line + "\n")
+                proc.stdin.flush()
+            except (BrokenPipeError, OSError):
+                pass   # the process is gone: the run's readiness wait names it
+        self.runs += 1
+
+    def discard(self) -> None:
+        """Stop the processes (after a failed run: nothing of it may reach the next)."""
+        procs, self.procs = list(self.procs.values()), {}
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)   # a stopped process would not act on SIGTERM
+                proc.terminate()
+        deadline = time.monotonic() + 3.0
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            _close_stdin(proc)
+
+    def close(self) -> None:
+        """End of the batch: end of stdin ends each idle service; then the session."""
+        if self.closed:
+            return
+        self.closed = True
+        procs = list(self.procs.values())
+        for proc in procs:
+            _close_stdin(proc)
+        deadline = time.monotonic() + 5.0
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        self.discard()
+        self.session.close()
+
+
+def _close_stdin(proc: subprocess.Popen) -> None:
+    try:
+        if proc.stdin and not proc.stdin.closed:
+            proc.stdin.close()
+    except (BrokenPipeError, OSError):
+        pass
