@@ -396,17 +396,19 @@ class Lockstep:
                 produced = self._step(session, inbox, step)
                 record_started = time.perf_counter()
                 with self._trace_section():
-                    for topic in (*self.cycle.order, p.ORCHESTRATOR_STATS):
-                        if topic in produced:   # real time: a late planner's messages come later
-                            recorder.write(topic, produced[topic])
-                            builder.add(topic, produced[topic])
-                    recorder.write_view(produced)   # the Foxglove scene and series of the step
-                    for topic, message, lateness_ms in self.late_messages:
-                        recorder.write(topic, message)
-                        builder.add(topic, message)
-                        self.lateness_ms.append(lateness_ms)
+                    # real time: a late planner's messages come later
+                    step_messages = [(topic, produced[topic]) for topic in
+                                     (*self.cycle.order, p.ORCHESTRATOR_STATS) if topic in produced]
+                    late = [(topic, message) for topic, message, _ms in self.late_messages]
+                    self.lateness_ms += [ms for _t, _m, ms in self.late_messages]
                     self.late_messages = []
-                    recorder.flush()
+                    for topic, message in step_messages + late:
+                        builder.add(topic, message)
+                    # The step's messages, then its Foxglove scene and series, then late
+                    # planner answers, as one hand-over to the writer thread.
+                    recorder.write_step(step_messages, produced)
+                    if late:
+                        recorder.write_step(late, None)
                 self._last_record_ms = (time.perf_counter() - record_started) * 1e3
                 self._partial = {}
                 if self.progress:

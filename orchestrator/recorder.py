@@ -199,6 +199,13 @@ class Recorder:
                     self._writer.add_metadata(*args)
                 elif kind == "flush":
                     self._writer.flush()
+                elif kind == "step":
+                    messages, produced = args
+                    for topic, message in messages:
+                        self._write_now(topic, message)
+                    if produced is not None:
+                        self._write_view(produced)
+                    self._writer.flush()
             except BaseException as exc:  # noqa: BLE001 - handed to the caller
                 self._error = exc
 
@@ -265,6 +272,16 @@ class Recorder:
         self._raise_pending()
         if self._scene is not None:
             self._jobs.put(("view", dict(produced)))
+
+    def write_step(self, messages: list[tuple[str, dict]], produced: dict[str, dict] | None) -> None:
+        """A whole step in one hand-over: its messages in order, its view (from
+        ``produced``; nothing without a scenario) and the flush. One job wakes the writer
+        thread once per step, not once per message (each wake-up is a GIL hand-over that
+        the orchestrator's next tick waits for)."""
+        self._raise_pending()
+        self.count += len(messages)
+        view = dict(produced) if produced is not None and self._scene is not None else None
+        self._jobs.put(("step", list(messages), view))
 
     def hold(self) -> None:
         """Keep the writer thread from starting new jobs until release()."""
