@@ -45,6 +45,14 @@ messages and the cores' types. This page is generated from it (`docs/make_protoc
 4. At the end it publishes `{p.SHUTDOWN}`; the services undeclare their tokens and exit
    (SIGTERM, then SIGKILL, for one that does not).
 
+In a batch (`cosim compare`, `cosim sweep`) the services outlive a run: each worker keeps
+four processes started with `--pool` (orchestrator/pool.py) and the router session. For
+every run the orchestrator writes one line to each service's stdin, with the run's id, its
+secret and its log file; the service then does steps 2-4 for that run on its open session
+(fresh components from the run's scenario, every run entity undeclared at the end) and
+reads the next line. End of stdin ends it. A run that fails in any way stops the pool's
+processes, and the next run starts new ones.
+
 A service whose process ends (or, for one started by hand, whose last token is withdrawn)
 ends the run as "died"; a step whose messages do not all arrive within
 `orchestrator.step_timeout_s` ends it as "timeout", naming the first service in cycle order
