@@ -162,3 +162,31 @@ def write_data(seed: int, data: dict, path: Path) -> Scenario:
     path.write_text(to_toml(data, f"Random scenario, family seed {seed}: `cosim scenario random "
                                   f"--seed {seed}`.\nDistribution: experiments/random_scenario.py."))
     return scenario
+
+
+def with_crowd(scenario: Scenario, n_people: int, seed: int = 0) -> Scenario:
+    """``scenario`` with people added until it has ``n_people``: a crowd for the cost of
+    the planner and the filter against the number of people (benchmarks/crowd_scaling.py,
+    tests/test_pruning.py). Each added person starts uniformly in the workspace, at least
+    1.5 m from the start and the goal (no safety disc on either), and walks in a uniform
+    direction at U(0.1, 0.4) m/s, with the scenario's radius and noise (numpy PCG64 seeded
+    with ``seed``)."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    x_lo, x_hi, y_lo, y_hi = scenario.workspace
+    start, goal = scenario.robot.start[:2], scenario.robot.goal
+    template = scenario.obstacles[0] if scenario.obstacles else None
+    data = scenario.to_dict()
+    people = list(data["obstacles"])
+    while len(people) < n_people:
+        x, y = rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi)
+        if min(math.dist((x, y), start), math.dist((x, y), goal)) < 1.5:
+            continue
+        heading, speed = rng.uniform(-math.pi, math.pi), rng.uniform(0.1, 0.4)
+        people.append({"position": [round(x, 3), round(y, 3)],
+                       "velocity": [round(speed * math.cos(heading), 3),
+                                    round(speed * math.sin(heading), 3)],
+                       "radius_m": template.radius_m if template else 0.25,
+                       "noise_std_m": template.noise_std_m if template else 0.01})
+    data["obstacles"] = people
+    data["name"] = f"{scenario.name}-crowd{n_people}"
+    return Scenario.from_dict(data)

@@ -15,6 +15,7 @@ import time
 import pytest
 
 from experiments import compare, random_scenario, stats, sweep
+from tests.helpers import SCENARIOS
 from experiments.batch import code_version, execute, parse_seeds, run_key
 from services.settings import Scenario
 
@@ -116,6 +117,20 @@ def test_random_family_is_valid_and_reproducible(tmp_path):
                 ox, oy = o.position[0] + o.velocity[0] * k * 0.1, o.position[1] + o.velocity[1] * k * 0.1
                 blocked |= point_segment_distance(ox, oy, px, py, *bs) < o.radius_m
             assert blocked, (seed, o)
+
+
+def test_a_crowd_keeps_the_scenario_and_adds_valid_people():
+    from orchestrator.scenario import load_scenario
+    base, _ = load_scenario(SCENARIOS / "scenario2.toml")
+    crowd = random_scenario.with_crowd(base, 50, seed=3)
+    assert crowd == random_scenario.with_crowd(base, 50, seed=3) != random_scenario.with_crowd(base, 50, seed=4)
+    assert len(crowd.obstacles) == 50 and crowd.obstacles[:len(base.obstacles)] == base.obstacles
+    assert crowd.replace(obstacles=base.obstacles, name=base.name) == base
+    x_lo, x_hi, y_lo, y_hi = base.workspace
+    for o in crowd.obstacles[len(base.obstacles):]:
+        assert x_lo <= o.position[0] <= x_hi and y_lo <= o.position[1] <= y_hi
+        assert min(math.dist(o.position, base.robot.start[:2]), math.dist(o.position, base.robot.goal)) >= 1.5
+        assert 0.1 - 1e-3 <= math.hypot(*o.velocity) <= 0.4 + 1e-3
 
 
 @pytest.mark.process
