@@ -284,8 +284,12 @@ class PlannerSettings:
                           "by a hash of the code in $MMWAVE_COSIM_CACHE or "
                           "~/.cache/mmwave-cosim/jit; the first build of a problem takes "
                           "seconds to a minute at construction, never in a step")
-    rti_iterations: int = _f(1, "Gauss-Newton SQP steps per decision in solver = 'sqp_rti'",
-                             lo=1, hi=20)
+    rti_iterations: int = _f(1, "Gauss-Newton SQP steps per decision in solver = 'sqp_rti' "
+                                "(at most, with rti_step_tolerance_m > 0)", lo=1, hi=20)
+    rti_step_tolerance_m: float = _f(
+        0.0, "solver = 'sqp_rti': stop the SQP steps of a decision early once a step moves no "
+             "planned position by more than this (an SQP to convergence on HPIPM, with "
+             "rti_iterations as its limit); 0 = always rti_iterations steps", lo=0.0, hi=10.0)
     rti_extra_blocking_margin_m: float = _f(
         0.07, "added to blocking_margin_m in solver = 'sqp_rti': its Gauss-Newton steps track "
               "the plan and meet shadow edges at higher rates than a converged solve, which "

@@ -388,6 +388,33 @@ def test_solver_prints_nothing(capfd):
     assert captured.out == "" and captured.err == ""
 
 
+def test_sqp_steps_stop_at_the_step_tolerance_and_never_exceed_the_limit():
+    """rti_step_tolerance_m > 0: the SQP steps of a decision stop once a step moves no
+    planned position by more than it (status 'rti_converged'), at most rti_iterations."""
+    observations, single = rollout(NmpcPlanner(make_scenario("proposed", horizon=20,
+                                                             solver="sqp_rti")), 10)
+
+    def decisions(iterations, tolerance):
+        planner = NmpcPlanner(make_scenario("proposed", horizon=20, solver="sqp_rti",
+                                            planner__rti_iterations=iterations,
+                                            planner__rti_step_tolerance_m=tolerance))
+        return [planner.make_step(obs) for obs in observations]
+
+    # A tolerance no step can miss: one step per decision, exactly the single-step mode.
+    loose = decisions(6, 10.0)
+    plan = lambda o: (o.command, o.plan_xy, o.plan_rate_Mbps, o.iterations)  # noqa: E731
+    assert [plan(o) for o in loose] == [plan(o) for o in single]
+    assert all(o.status == "rti_converged" for o in loose[1:])
+    # Without a tolerance every decision takes all its steps; with one, some stop early
+    # and take fewer QP iterations than the full count on the same observations.
+    full, early = decisions(4, 0.0), decisions(4, 1e-3)
+    assert all(o.status == "rti" for o in full[1:])
+    stopped = [i for i, o in enumerate(early[1:], 1) if o.status == "rti_converged"]
+    assert stopped, [o.status for o in early]
+    assert early[stopped[0]].iterations < full[stopped[0]].iterations
+    assert all(o.success for o in early)
+
+
 def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     """The real-time mode in closed loop (Scenario 2, seed 1, in-process): it reaches the
     goal without collision, every warm step is one QP that HPIPM solved at the first

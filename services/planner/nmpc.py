@@ -421,7 +421,14 @@ class NmpcPlanner:
                     self._solver_warm, x0, lam_x0, lam_g0, lbx, ubx, params)
                 return (w, lam_x, lam_g, success, f"rti_qp_failed:ipopt:{status}",
                         qp_iterations + iterations)
-            w = np.clip(w_new, lbx, ubx)
+            w_new = np.clip(w_new, lbx, ubx)
+            tolerance = self.scenario.planner.rti_step_tolerance_m
+            converged = tolerance > 0 and float(np.max(np.abs(
+                self.layout.trajectory(w_new)[1][:, :2] - self.layout.trajectory(w)[1][:, :2]))) <= tolerance
+            w = w_new
+            if converged:
+                status = "rti_converged" if status == "rti" else status
+                break
         return w, lam_x, lam_g, True, status, qp_iterations
 
     # ------------------------------------------------------------------ reference
