@@ -288,6 +288,22 @@ def test_deterministic_two_fresh_planners_give_identical_outputs(mode):
     assert decision(b.make_step(observations[0])) == decision(outs_a[0])
 
 
+def test_a_built_problem_is_reused_with_its_inputs_cleared():
+    """A second planner of the same problem (another seed) takes the first one's solvers,
+    and starts exactly as a new one would: the same outputs as the first planner's on the
+    same observations, after the first has left its own inputs in the solvers' buffers."""
+    from services.planner import nmpc
+    sc = make_scenario("proposed", horizon=20)
+    a = NmpcPlanner(sc)
+    observations, outs_a = rollout(a, 6)
+    b = NmpcPlanner(sc.replace(seed=sc.seed + 1))
+    assert b._solver_warm is a._solver_warm and b._solver_cold is a._solver_cold
+    assert [decision(b.make_step(obs)) for obs in observations] == [decision(o) for o in outs_a]
+    other = NmpcPlanner(make_scenario("comm_baseline", horizon=20))
+    assert other._solver_warm is not a._solver_warm
+    assert len(nmpc._BUILT) <= nmpc._BUILT_MAX
+
+
 def test_warm_start_makes_later_steps_cheap():
     sc = make_scenario("proposed", horizon=30)
     planner = NmpcPlanner(sc)

@@ -147,7 +147,7 @@ _SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is o
 #: serves one run after another (orchestrator/pool.py), and a batch's runs of one method
 #: differ in the seed only, which the NLP does not contain. Building costs 0.1-0.4 s.
 _BUILT: "OrderedDict[str, dict]" = OrderedDict()
-_BUILT_MAX = 16   # problems kept (a sweep's grid points are others); oldest dropped first
+_BUILT_MAX = 8   # problems kept (~20 MB each at N = 40; a batch runs one problem per block of seeds)
 _BUILT_ATTRS = ("_lbg", "_ubg", "_cnr_fun", "_solver_cold", "_solver_warm", "_rti_attempts")
 
 
