@@ -1,6 +1,8 @@
 """The process adapter: serve one component over Zenoh.
 
     cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT
+    python -m services.NAME --pool --endpoint tcp/127.0.0.1:PORT   (a batch's pool: runs
+                                                                     assigned on stdin)
 
 1. Open a Zenoh session in client mode, connected to the orchestrator's endpoint (the
    orchestrator's session is the router; no separately installed router, multicast
