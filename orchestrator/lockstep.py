@@ -345,6 +345,8 @@ class Lockstep:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for stale in ("summary.json", "fault.json"):
             (self.out_dir / stale).unlink(missing_ok=True)
+        if self.pool is not None:
+            self.pool.begin_run()
         listen = [self.pool.endpoint] if self.pool is not None else self._listen_endpoints()
         endpoint = ", ".join(listen)
         inbox = self.inbox = Inbox(self.gate, set(p.SCHEMAS))

@@ -12,6 +12,12 @@ fresh components for it and serves it exactly as a process-per-run service does,
 run's messages are bit-identical to a process-per-run run of the same scenario and seed
 (tests/test_pool.py).
 
+Memory: Zenoh keeps a little state for every key a session has seen, and every run has
+keys of its own (its run id): ~80 kB per run in the router session, ~20 kB in each service
+(measured: benchmarks/NOTES.md "Service pool and batch speed"). So after ``max_runs`` runs
+the pool starts over with a new session and new processes, which bounds a long sweep's
+memory for one start-up (~1 s) per ``max_runs`` runs.
+
 Isolation: a run that ends in any fault (a service died or timed out, an interrupt, a
 fault the orchestrator raised) costs the pool its processes: they are stopped, and the
 next run starts fresh ones, so whatever a failed run left behind in a process cannot
@@ -45,14 +51,30 @@ class ServicePool:
                 Lockstep(scenario, text, out_dir, pool=pool).run()
     """
 
-    def __init__(self, port: int | None = None):
-        from orchestrator.lockstep import free_port
-        self.endpoint = f"tcp/127.0.0.1:{port or free_port()}"
-        self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+    #: Runs before the pool starts over (see the module docstring, "Memory").
+    MAX_RUNS = 200
+
+    def __init__(self, port: int | None = None, max_runs: int = MAX_RUNS):
+        self.max_runs = max_runs
+        self._open_session(port)
         self.procs: dict[str, subprocess.Popen] = {}
         self.runs = 0          # runs assigned to the current processes
         self.generations = 0   # how many times processes were (re)started
         self.closed = False
+
+    def _open_session(self, port: int | None = None) -> None:
+        from orchestrator.lockstep import free_port
+        self.endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+
+    def begin_run(self) -> None:
+        """Before a run reads ``session`` and ``endpoint``: after ``max_runs`` runs, start
+        over with a new session (on a new port) and new processes (module docstring)."""
+        if self.runs >= self.max_runs:
+            self.discard()
+            self.session.close()
+            self._open_session()
+            self.runs = 0
 
     def __enter__(self) -> "ServicePool":
         return self

@@ -159,3 +159,20 @@ def test_a_batch_offline_run_takes_the_targets_of_its_proposed_run(tmp_path, no_
                           ["scenario"]["resolved_json"])
     assert resolved["planner"]["offline_arrival_s"] == proposed["duration_s"] + 1.0
     assert again["steps"] == offline["steps"] + 10
+
+
+def test_the_pool_starts_over_after_max_runs(short_scenario_file, tmp_path, no_leftover_processes):
+    """Bounded memory over a long batch: after max_runs runs a new session and new processes
+    serve the next run, which is still the fresh-process run."""
+    path = short_scenario_file(seed=5, duration=1.0)
+    with ServicePool(max_runs=2) as pool:
+        endpoints, generations = [], []
+        for i in range(5):
+            last = _run(path, tmp_path / f"r{i}", f"r{i}", pool)
+            endpoints.append(pool.endpoint)
+            generations.append(pool.generations)
+    assert generations == [1, 1, 2, 2, 3]
+    assert endpoints[0] == endpoints[1] != endpoints[2] == endpoints[3] != endpoints[4]
+    fresh = _run(path, tmp_path / "fresh", "fresh")
+    assert deterministic_messages(last.trace_path, "r4") == \
+        deterministic_messages(fresh.trace_path, "fresh")
