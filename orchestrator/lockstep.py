@@ -15,7 +15,9 @@ One step k, as a newcomer would follow it:
    stops (goal reached, or max_duration_s).
 
 The orchestrator is the only clock; the services only react to messages of the step. The
-orchestrator's Zenoh session is the router the services connect to (loopback only). Every
+orchestrator's Zenoh session is the router the services connect to (loopback only; in a
+batch, a service pool keeps that session and the services for the next run:
+orchestrator/pool.py). Every
 message carries the run's tag and is checked on arrival (services/protocol.py,
 "authenticity"). A service that does not deliver its messages of a step within
 ``step_timeout_s`` ends the run as a timeout; one whose process ends (or, started by hand,

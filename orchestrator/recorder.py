@@ -193,8 +193,6 @@ class Recorder:
                 kind, *args = job
                 if kind == "msg":
                     self._write_now(*args)
-                elif kind == "view":
-                    self._write_view(*args)
                 elif kind == "meta":
                     self._writer.add_metadata(*args)
                 elif kind == "flush":
@@ -266,12 +264,6 @@ class Recorder:
         self._raise_pending()
         self._jobs.put(("msg", topic, message))
         self.count += 1
-
-    def write_view(self, produced: dict[str, dict]) -> None:
-        """The step's scene and series (nothing without a scenario)."""
-        self._raise_pending()
-        if self._scene is not None:
-            self._jobs.put(("view", dict(produced)))
 
     def write_step(self, messages: list[tuple[str, dict]], produced: dict[str, dict] | None) -> None:
         """A whole step in one hand-over: its messages in order, its view (from
