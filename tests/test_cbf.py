@@ -384,3 +384,66 @@ def test_outputs_are_bit_identical_for_identical_inputs():
     assert strip == [(o.command, o.intervened, o.min_barrier, o.status, o.feasible)
                      for o in second.outputs]
     assert sum(o.qp_ms > 0 for o in first.outputs) > 5
+
+
+def test_obstacles_that_cannot_come_near_are_left_out_and_change_nothing(monkeypatch):
+    """The rollout leaves out the people no candidate can reach within the horizon
+    (CbfFilter.can_come_near); on random crowded states, with every kind of outcome, the
+    filter's output is the one it gives with every person kept."""
+    rng = np.random.default_rng(7)
+    scenario = make_scenario()
+    pruned = CbfFilter(scenario)
+    full = CbfFilter(scenario)
+    monkeypatch.setattr(full, "can_come_near", lambda obs: np.ones(len(obs.obstacles), bool))
+    robot = scenario.robot
+    statuses, left_out = set(), 0
+    for case in range(150):
+        pose = Pose(rng.uniform(1, 9), rng.uniform(1, 9), rng.uniform(-math.pi, math.pi))
+        last = Command(rng.uniform(0.0, robot.v_max_mps), rng.uniform(-0.5, 0.5), RATE_MBPS)
+        people = []
+        for i in range(30):
+            # half of them around the robot, the rest anywhere on the site
+            centre = (pose.x_m, pose.y_m) if i % 2 == 0 else (5.0, 5.0)
+            spread = 1.5 if i % 2 == 0 else 6.0
+            x, y = np.asarray(centre) + rng.uniform(-spread, spread, 2)
+            heading, speed = rng.uniform(-math.pi, math.pi), rng.uniform(0.0, 0.8)
+            people.append(Obstacle(i, float(x), float(y), speed * math.cos(heading),
+                                   speed * math.sin(heading), 0.25))
+        obs = Observation(step=case, t_s=0.1 * case, pose=pose, buffer_Mb=0.0, last_command=last,
+                          obstacles=tuple(people))
+        nominal = Command(min(robot.v_max_mps, last.v_mps + 0.05), last.omega_radps, RATE_MBPS)
+        a, b = pruned.make_step(obs, nominal), full.make_step(obs, nominal)
+        assert (a.command, a.intervened, a.min_barrier, a.status, a.feasible) == \
+            (b.command, b.intervened, b.min_barrier, b.status, b.feasible), case
+        statuses.add(a.status)
+        left_out += int((~pruned.can_come_near(obs)).sum())
+    # The cases cover what the filter does, and the rule did leave people out.
+    assert {"nominal_safe", "filtered"} <= statuses and statuses & {"infeasible", "recovering"}
+    assert left_out > 150
+
+
+def test_no_reachable_point_comes_near_a_left_out_obstacle():
+    """The reach bound itself: for people left out, no rollout of any candidate and backup
+    brings the gap below zero (checked on the rollout with every person kept)."""
+    rng = np.random.default_rng(11)
+    scenario = make_scenario()
+    filt = CbfFilter(scenario)
+    for case in range(40):
+        pose = Pose(rng.uniform(2, 8), rng.uniform(2, 8), rng.uniform(-math.pi, math.pi))
+        people = tuple(Obstacle(i, float(x), float(y), float(vx), float(vy), 0.25)
+                       for i, (x, y, vx, vy) in enumerate(zip(rng.uniform(0, 10, 12), rng.uniform(0, 10, 12),
+                                                              rng.uniform(-0.6, 0.6, 12),
+                                                              rng.uniform(-0.6, 0.6, 12))))
+        obs = Observation(step=0, t_s=0.0, pose=pose, buffer_Mb=0.0,
+                          last_command=Command(0.8, 0.0, RATE_MBPS), obstacles=people)
+        near = filt.can_come_near(obs)
+        gv = np.linspace(scenario.robot.v_min_mps, scenario.robot.v_max_mps, 7)
+        gw = np.linspace(-scenario.robot.omega_max_radps, scenario.robot.omega_max_radps, 7)
+        cv, cw = np.repeat(gv, 7), np.tile(gw, 7)
+        for i in np.flatnonzero(~near):
+            alone = Observation(step=0, t_s=0.0, pose=pose, buffer_Mb=0.0,
+                                last_command=obs.last_command, obstacles=(people[i],))
+            full = CbfFilter(scenario)
+            full.can_come_near = lambda o: np.ones(len(o.obstacles), bool)
+            values, first = full.rollout(alone, cv, cw)
+            assert (values > 0).all() and (first == full.horizon_steps).all(), (case, i)

@@ -135,6 +135,8 @@ SEGMENT_POINTS = 16
 # Inside the inflated disc (obstacle noise pushed it there) the predicted depth must shrink
 # by this fraction per second, or noise would walk a standing obstacle into a waiting robot.
 RECOVERY_RATE = 1.0
+#: Kept in the rollout within this much of the reach bound of can_come_near (rounding).
+PRUNE_SLACK_M = 1e-6
 
 
 def _toward(value: float, target: float, max_step: float) -> float:
@@ -273,10 +275,14 @@ class CbfFilter:
         robot = self.scenario.robot
         pose = obs.pose
         C = len(cand_v)
-        ox0 = np.array([o.x_m for o in obs.obstacles])
-        oy0 = np.array([o.y_m for o in obs.obstacles])
-        ovx = np.array([o.vx_mps for o in obs.obstacles])
-        ovy = np.array([o.vy_mps for o in obs.obstacles])
+        near = self.can_come_near(obs)
+        if not near.any():   # every gap stays positive: safe, whatever the candidate
+            return np.full((C, self._n_backups, H), np.inf), np.full((C, self._n_backups), H)
+        obstacles = [o for o, keep in zip(obs.obstacles, near) if keep]
+        ox0 = np.array([o.x_m for o in obstacles])
+        oy0 = np.array([o.y_m for o in obstacles])
+        ovx = np.array([o.vx_mps for o in obstacles])
+        ovy = np.array([o.vy_mps for o in obstacles])
         r = self.r_horizon
         tau = np.minimum(0.0, np.hypot(pose.x_m - ox0, pose.y_m - oy0) - r)   # (N,)
         # inside the inflated disc: the allowed depth shrinks by RECOVERY_RATE per second
@@ -305,6 +311,25 @@ class CbfFilter:
         negative = values < 0.0
         first = np.where(negative.any(axis=2), negative.argmax(axis=2), H)
         return values, first
+
+    def can_come_near(self, obs: Observation) -> np.ndarray:
+        """Per obstacle, whether any candidate and backup can bring a gap of (3) to zero
+        within the horizon. Every speed of the rollout lies in [v_min, v_max], so the robot
+        moves at most v_reach dt per step (v_reach = max(v_max, |v_min|)) and the obstacle
+        |v^o| dt; with tau_o <= 0, every gap of an obstacle with
+
+            |p_k - p^o_k| - (v_reach + |v^o|) H dt - r > 0
+
+        stays positive at every step. Such an obstacle changes no safe/unsafe verdict, no
+        first violation and no J of an unsafe candidate (whose minimum is negative, so
+        another obstacle's): leaving it out of the rollout changes no output, and the cost
+        of a crowd grows with the people near the robot (tests/test_cbf.py checks both)."""
+        robot, pose = self.scenario.robot, obs.pose
+        v_reach = max(robot.v_max_mps, abs(robot.v_min_mps))
+        travel = self.horizon_steps * self.dt
+        return np.array([math.hypot(pose.x_m - o.x_m, pose.y_m - o.y_m)
+                         - (v_reach + math.hypot(o.vx_mps, o.vy_mps)) * travel - self.r_horizon
+                         <= PRUNE_SLACK_M for o in obs.obstacles], dtype=bool)
 
     def safe(self, obs: Observation, cand_v: np.ndarray, cand_w: np.ndarray) -> np.ndarray:
         """(3): some backup keeps every predicted gap >= 0 over the horizon."""
