@@ -25,6 +25,8 @@ from services import protocol as p
 from services.settings import METHODS, ScenarioError
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: The methods whose planner is the receding-horizon NMPC (cosim retreat re-solves it).
+NMPC_METHODS = ("proposed", "motion_baseline", "comm_baseline")
 
 
 def _version() -> str:
@@ -331,6 +333,34 @@ def cmd_sweep(args) -> int:
     return EXIT_RUN_FAILED if failed else EXIT_OK
 
 
+def cmd_retreat(args) -> int:
+    from experiments import retreat
+    from orchestrator.scenario import load_scenario
+    try:
+        overrides = _overrides(args)   # ends with planner.method = --method
+        for path in args.scenarios:   # every file valid before anything runs (exit 2)
+            load_scenario(path, overrides)
+        out = check_output_dir(Path(args.out) if args.out else Path("runs") / "retreat")
+    except ValueError as exc:  # ScenarioError and OutputError are ValueErrors
+        print(f"cosim retreat: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    total = len(args.scenarios) * len(args.seeds)
+    progress = _Progress(total, f"retreat {args.method}")
+    try:
+        results = retreat.analyse(args.scenarios, args.seeds, overrides,
+                                  jobs=args.jobs or os.cpu_count() or 1,
+                                  on_done=lambda r: progress({"status": "ok"}))
+    except KeyboardInterrupt:
+        print(f"\ncosim retreat: interrupted; nothing written to {out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        progress.close()
+    path = retreat.write(out / "retreat.json", results)
+    print(retreat.format_table(retreat.table(results)))
+    print(f"wrote {path} (`cosim plot {out}` draws the figure)")
+    return EXIT_OK
+
+
 def cmd_plot(args) -> int:
     from experiments.plots import plot_directory
     directory = Path(args.directory)
@@ -447,6 +477,28 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--times", type=float, nargs="+", metavar="T_S",
                       help="snapshot times in seconds (default: spread over the runs)")
     plot.set_defaults(func=cmd_plot)
+
+    rt = sub.add_parser("retreat", help="is reversing a method's cheapest plan? a search at every reverse onset",
+                        description="Run a method in process on each scenario and seed; wherever its "
+                                    "NMPC starts to reverse, solve the same horizon problem again with "
+                                    "reversing forbidden (v >= 0) from several starts, and compare the "
+                                    "method's own objective J: a ratio J_forward / J_chosen above 1 "
+                                    "says reversing was the cheaper plan. Prints one row per scenario "
+                                    "and writes DIR/retreat.json; `cosim plot DIR` draws the robot's "
+                                    "bearing beside the people's shadows with the reverse segments "
+                                    "(experiments/retreat.py).")
+    rt.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (TOML)")
+    rt.add_argument("--method", default="comm_baseline", choices=NMPC_METHODS,
+                    help="the NMPC method to analyse (default comm_baseline)")
+    rt.add_argument("--seeds", type=_seeds, default=_seeds("1-20"), help="e.g. 1-5 (default 1-20)")
+    rt.add_argument("--psi-Mbps", dest="psi_Mbps", type=float,
+                    help="override buffer.psi_Mbps, the incoming data rate")
+    rt.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override any scenario key (repeatable); see docs/scenarios.md")
+    rt.add_argument("--jobs", type=_positive_int, default=None,
+                    help="runs in parallel (default: number of cores)")
+    rt.add_argument("--out", help="output directory (default runs/retreat)")
+    rt.set_defaults(func=cmd_retreat, seed=None)
 
     scen = sub.add_parser("scenario", help="scenario tools (random families)")
     scen_sub = scen.add_subparsers(dest="scenario_command", required=True)

@@ -29,6 +29,10 @@ by scenario name and seed, and the figures go to ``DIR/figures/``:
     scenario has runs of two or more methods: energy against time to goal per run, and
     per method the mean motion and communication energy stacked, with the 95 % interval
     of the total, one panel per power policy. ``fig6``: a sweep's paired reductions.
+``fig8_retreat_<scenario>.png``, from a ``cosim retreat`` result (``retreat.json``): the
+    robot's bearing from the base station beside every person's shadow (lowest seed) with
+    the reverse segments marked, and, over all seeds, what not reversing would have cost
+    the method at each reverse onset (see draw_retreat).
 
 By default only the lowest seed of each scenario is drawn (``all_seeds=True``: every seed).
 Snapshot times default to evenly spaced times over the runs' durations (``times_s`` to
@@ -60,6 +64,7 @@ matplotlib.use("Agg")  # no display: figures are files
 import matplotlib.colors  # noqa: E402
 import matplotlib.image  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import patheffects  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
@@ -796,10 +801,12 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
     directory = Path(directory)
     out = Path(out) if out is not None else directory / "figures"
     sweeps = sorted(directory.rglob("sweep_reductions.csv"))
+    retreats = sorted(directory.rglob("retreat.json"))
     traces = find_traces(directory)
-    if not traces and sweeps:   # a sweep's summary alone: its reduction figures
+    if not traces and (sweeps or retreats):   # summaries alone: their figures
         out.mkdir(parents=True, exist_ok=True)
-        return [figure_reductions(path, out) for path in sweeps]
+        return ([figure_reductions(path, out) for path in sweeps]
+                + [f for path in retreats for f in figure_retreat(path, out)])
     if not traces:
         raise FileNotFoundError(f"no trace.mcap below {directory}")
     runs = []
@@ -825,6 +832,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
     written = [figure_energy_time(name, same, out) for name, same in energy_time]
     written += [figure_energy_breakdown(name, same, out) for name, same in energy_time]
     written += [figure_reductions(path, out) for path in sweeps]
+    written += [f for path in retreats for f in figure_retreat(path, out)]
     for g in groups:
         written.append(figure_snapshots(g, out, times_s))
         written.append(figure_timeseries(g, out))
@@ -994,6 +1002,103 @@ def draw_reductions(ax, rows: Sequence[dict]) -> dict[str, tuple[np.ndarray, np.
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=7)
     return plotted
+
+
+def figure_retreat(path: Path, out: Path) -> list[Path]:
+    """Fig. 8 of a ``cosim retreat`` result, one file per scenario (see draw_retreat)."""
+    from experiments import retreat
+    runs = retreat.read(path)
+    written = []
+    for name in dict.fromkeys(r["scenario"] for r in runs):
+        fig, axes = plt.subplots(1, 2, figsize=(13.0, 5.0), layout="constrained",
+                                 gridspec_kw={"width_ratios": [1.6, 1.0]})
+        draw_retreat(axes, [r for r in runs if r["scenario"] == name])
+        target = out / f"fig8_retreat_{_slug(name)}.png"
+        fig.savefig(target, dpi=DPI)
+        plt.close(fig)
+        written.append(target)
+    return written
+
+
+def shadow_bands(series: dict) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """From a retreat run's series: time, the robot's bearing from the base station (deg),
+    and per person (centre bearing, half-width, mask) with half-width asin((r + m) / d_o),
+    the angle its blocking disc subtends, and the mask true where the person is nearer the
+    base station than the robot (only then can its shadow reach the robot)."""
+    t = np.array(series["t_s"])
+    bx, by = series["base_station"]
+    rx, ry = np.array(series["x_m"]) - bx, np.array(series["y_m"]) - by
+    robot_bearing = np.degrees(np.arctan2(ry, rx))
+    robot_range = np.hypot(rx, ry)
+    px = np.array(series["people_x_m"]) - bx
+    py = np.array(series["people_y_m"]) - by
+    bands = []
+    for i, radius in enumerate(series["people_r_m"]):
+        d = np.maximum(np.hypot(px[:, i], py[:, i]), 1e-6)
+        half = np.degrees(np.arcsin(np.clip((radius + series["blocking_margin_m"]) / d, 0.0, 1.0)))
+        centre = np.degrees(np.arctan2(py[:, i], px[:, i]))
+        # Within 180 deg of the robot's bearing, so a band does not jump at +-180.
+        centre = robot_bearing + (centre - robot_bearing + 180.0) % 360.0 - 180.0
+        bands.append((centre, half, d < robot_range))
+    return t, robot_bearing, bands
+
+
+def draw_retreat(axes, runs: Sequence[dict]) -> dict:
+    """Left: for the lowest seed, the robot's bearing from the base station over time and
+    each person's shadow (the band of bearings its blocking disc covers, drawn while the
+    person is nearer the base station than the robot), the reverse segments thick red and
+    the NLOS steps marked. A robot whose bearing stays just outside a band that sweeps
+    toward it is backing away from a shadow. Right: every reverse onset of every seed, the
+    method's objective of the best forward-only plan over that of the reversing plan it
+    chose (log scale; above 1: reversing was cheaper), by what makes the forward plan
+    dear. Returns what was drawn (for tests)."""
+    from experiments import retreat
+    run = min(runs, key=lambda r: r["seed"])
+    ax = axes[0]
+    t, bearing, bands = shadow_bands(run["series"])
+    colours = plt.get_cmap("tab10")
+    for i, (centre, half, near) in enumerate(bands):
+        ax.fill_between(t, np.where(near, centre - half, np.nan), np.where(near, centre + half, np.nan),
+                        color=colours(i % 10), alpha=0.35, linewidth=0, label=f"person {i}'s shadow")
+    v = np.array(run["series"]["v_mps"])
+    ax.plot(t, bearing, color="black", linewidth=1.2, label="robot")
+    reverse = np.where(v < 0.0, bearing, np.nan)
+    ax.plot(t, reverse, color="#d62728", linewidth=3.5, label="robot reversing")
+    nlos = ~np.array(run["series"]["los"])
+    ax.scatter(t[nlos], bearing[nlos], marker="x", color="#d62728", s=18, zorder=5, label="NLOS step")
+    # The bearings the robot passes through, and a margin: where the shadows matter.
+    ax.set_ylim(np.min(bearing) - 25.0, np.max(bearing) + 25.0)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("bearing from the base station (deg)")
+    ax.set_title(f"{run['scenario']}, {METHOD_NAMES.get(run['method'], run['method'])}, seed {run['seed']}: "
+                 f"{run['reverse_m']:.1f} m reversed", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+
+    ax = axes[1]
+    drawn = {}
+    disc = retreat.COLLISION_SLACK_M2
+    causes = (("forward plan enters a safety disc", lambda o: o["forward_collision_slack_m2"] > disc, "#d62728"),
+              ("forward plan sends through a shadow", lambda o: o["forward_collision_slack_m2"] <= disc, "#1f77b4"))
+    onsets = [(r["seed"], o) for r in runs for o in r["onsets"] if retreat.finite(o["ratio"])]
+    for label, test, colour in causes:
+        pts = [(seed, o["ratio"]) for seed, o in onsets if test(o)]
+        if pts:
+            seeds, ratios = zip(*pts)
+            ax.scatter(seeds, ratios, color=colour, s=22, label=f"{label} ({len(pts)})", zorder=3)
+            drawn[label] = ratios
+    ax.axhline(1.0, color="black", linewidth=0.8)
+    ax.set_yscale("log")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.set_xlabel("seed")
+    ax.set_ylabel("J(best forward-only plan) / J(chosen reversing plan)")
+    unsolved = sum(1 for r in runs for o in r["onsets"] if not retreat.finite(o["ratio"]))
+    ax.set_title(f"every reverse onset, {len(runs)} seeds"
+                 + (f" ({unsolved} with no forward plan solved)" if unsolved else ""), fontsize=10)
+    ax.grid(True, alpha=0.3, which="both")
+    if drawn:
+        ax.legend(loc="best", fontsize=7)
+    return drawn
 
 
 def _paper_scenario_dict(name: str) -> dict | None:

@@ -60,6 +60,7 @@ WRITERS = {
     "compare": lambda out: ["compare", SCENARIO1, "--seeds", "1", "--out", out],
     "sweep": lambda out: ["sweep", SCENARIO1, "--grid", "buffer.psi_Mbps=100,500", "--out", out],
     "plot": lambda out: ["plot", REPO / "data", "--out", out],
+    "retreat": lambda out: ["retreat", SCENARIO1, "--seeds", "1", "--out", out],
     "scenario random": lambda out: ["scenario", "random", "--seed", "1", "--out", out],
 }
 

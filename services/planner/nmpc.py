@@ -148,7 +148,8 @@ _SEGMENT_EPS_M = 1e-4   # keeps sqrt differentiable when an obstacle centre is o
 #: differ in the seed only, which the NLP does not contain. Building costs 0.1-0.4 s.
 _BUILT: "OrderedDict[str, dict]" = OrderedDict()
 _BUILT_MAX = 8   # problems kept (~20 MB each at N = 40; a batch runs one problem per block of seeds)
-_BUILT_ATTRS = ("_lbg", "_ubg", "_cnr_fun", "_solver_cold", "_solver_warm", "_rti_attempts")
+_BUILT_ATTRS = ("_lbg", "_ubg", "_cnr_fun", "_objective_fun", "_solver_cold", "_solver_warm",
+                "_rti_attempts")
 
 
 def _problem_key(scenario: Scenario) -> str:
@@ -183,6 +184,7 @@ class PlannerOutput:
 class _Problem:
     cost: object              # CasADi SX expressions in (w, p)
     quad_cost: object         # the convex quadratic part (its Gauss-Newton Hessian is exact)
+    power_cost: object        # delta sum_j P_T,j (part of cost; 0 without communication terms)
     g: object                 # constraint rows (services/planner/layout.py RowLayout)
     gn_residuals: list        # r_j with delta P_T,j ~ delta c exp(r_j)
     gn_weights: list
@@ -309,6 +311,8 @@ class NmpcPlanner:
         self._guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # The not yet applied inputs of the last successful plan (the fallback).
         self._fallback_inputs: np.ndarray | None = None
+        # The decision vector w of the last solve (analysis: experiments/retreat.py).
+        self.last_solution: np.ndarray | None = None
         # Full predicted input sequence [v, omega, R_Mbps] (N x 3) of the last solve.
 
     def make_step(self, obs: Observation, motion: tuple | None = None) -> PlannerOutput:
@@ -345,6 +349,7 @@ class NmpcPlanner:
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
                       and np.all(np.isfinite(lam_g)))
         success = success and finite
+        self.last_solution = np.asarray(w, dtype=float).ravel().copy()
         inputs, states = self.layout.trajectory(w)
         z0 = self._initial_state(obs)
         xy = np.vstack([z0[None, :2], states[:, :2]])
@@ -387,6 +392,44 @@ class NmpcPlanner:
             status=status,
             success=success,
         )
+
+    # ------------------------------------------------------------------ analysis
+    # The horizon problem of one observation, evaluated and re-solved from other starts,
+    # without touching the planner's warm start (experiments/retreat.py asks whether a
+    # plan the planner chose is the cheapest one of its own problem).
+    def objective(self, obs: Observation, w: np.ndarray) -> tuple[float, float, float]:
+        """(J, its tracking and input terms, delta sum_j P_T,j) of the decision vector
+        ``w`` in the problem at ``obs``; the rest of J is the slacks' penalties."""
+        total, quad, power = self._objective_fun(np.asarray(w, dtype=float), self._parameters(obs))
+        return float(total), float(quad), float(power)
+
+    def start_from_inputs(self, obs: Observation, inputs: np.ndarray) -> np.ndarray:
+        """A decision vector from inputs u_0..u_{N-1} (N x nu, R in Gbps if free), the
+        states rolled out from the observed state, the slacks 0."""
+        inputs = np.asarray(inputs, dtype=float).reshape(self.N, self.nu)
+        z0 = self._initial_state(obs)
+        return self.layout.stack(z0, self._previous_input(obs)[:self.nu], inputs,
+                                 self._rollout(z0, inputs))
+
+    def cold_start(self, obs: Observation) -> np.ndarray:
+        """The decision vector a cold solve at ``obs`` starts from (_cold_guess)."""
+        return self._cold_guess(obs)
+
+    def resolve(self, obs: Observation, start: np.ndarray,
+                v_min_mps: float | None = None) -> tuple[np.ndarray, bool, str]:
+        """The problem at ``obs`` solved cold (Ipopt, the cold options) from ``start``;
+        with ``v_min_mps``, every stage's speed is also bounded below by it. Returns
+        (w, success, status)."""
+        params = self._parameters(obs)
+        lbx, ubx = self._variable_bounds(obs)
+        if v_min_mps is not None:
+            for j in range(self.N):
+                i = self.layout.input_copy_index(j, 0)
+                lbx[i] = max(lbx[i], v_min_mps)
+        w, _lam_x, _lam_g, success, status, _its = self._nlp_solve(
+            self._solver_cold, np.clip(start, lbx, ubx), np.zeros(self.n_w),
+            np.zeros(self.n_g), lbx, ubx, params)
+        return np.asarray(w, dtype=float).ravel(), success, status
 
     # ------------------------------------------------------------------ solver calls
     def _nlp_solve(self, solver, x0, lam_x0, lam_g0, lbx, ubx, params):
@@ -525,6 +568,10 @@ class NmpcPlanner:
         centres, params_o = _predicted_obstacles(obstacles, 0, self.dt)
         self._cnr_fun = ca.Function("expected_cnr_dB", [px, py, p],
                                     [self._expected_cnr_dB(px, py, centres, params_o)])
+        # J(w, p), its quadratic and its power part (analysis: objective(),
+        # experiments/retreat.py).
+        self._objective_fun = ca.Function("nmpc_objective", [w, p], [
+            problem.cost, problem.quad_cost, problem.power_cost])
         self._build_solvers(nlp, problem, w, p)
 
     def _build_solvers(self, nlp: dict, problem: "_Problem", w, p) -> None:
@@ -633,6 +680,7 @@ class NmpcPlanner:
 
         quad_cost = 0          # the convex quadratic part (Gauss-Newton Hessian exact)
         other_cost = 0         # power and slack terms
+        power_cost = ca.SX(0)  # the power terms alone (reported by objective())
         gn_residuals = []      # r_j with delta P_T,j ~ delta c exp(r_j) (for the GN Hessian)
         gn_weights = []
         rows = []
@@ -660,7 +708,9 @@ class NmpcPlanner:
             if self.has_comm:
                 centres, params = obstacles_at(j)
                 cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
-                other_cost += pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                power_j = pl.power_weight * self._tx_power_W(rate, cnr_dB)
+                other_cost += power_j
+                power_cost += power_j
                 gn_residuals.append(_LN2 * rate / bandwidth_GHz - _LN10_OVER_10 * cnr_dB)
                 gn_weights.append(pl.power_weight * c_pow)
                 s_pow = lay.slack(uc, "power")
@@ -686,8 +736,8 @@ class NmpcPlanner:
 
         g = ca.vertcat(*rows)
         assert g.shape[0] == self.rows.n_g
-        return _Problem(cost=cost, quad_cost=quad_cost, g=g, gn_residuals=gn_residuals,
-                        gn_weights=gn_weights)
+        return _Problem(cost=cost, quad_cost=quad_cost, power_cost=power_cost, g=g,
+                        gn_residuals=gn_residuals, gn_weights=gn_weights)
 
 
     def _row_bounds(self) -> tuple[list, list]:
