@@ -8,9 +8,9 @@ just solved is solved again with reversing forbidden,
 
     min_w J(w; z_k, obstacles_k)   s.t. the NMPC's constraints and v_j >= 0, j = 0..N-1,
 
-cold, from several starts (``FORWARD_STARTS``: the chosen plan with its speeds clipped
-at 0, the planner's own cold start, standing still, creeping, driving straight, arcs to
-either side). ``J`` is the method's own objective: for the communication baseline the
+cold, from seven starts (NmpcPlanner.forward_starts: the chosen plan with its speeds
+clipped at 0, the planner's own cold start, standing still, creeping, driving straight,
+arcs to either side). ``J`` is the method's own objective: for the communication baseline the
 paper's tracking and input terms plus delta P_T at R = psi. The best of those solves
 against the chosen plan's J,
 
@@ -42,16 +42,10 @@ from orchestrator.inprocess import run_inprocess
 from orchestrator.metrics import group_by_step
 from orchestrator.scenario import load_scenario
 from services import protocol as p
+from services.planner.nmpc import REVERSE_BELOW_MPS
 from services.registry import build_component
 from services.settings import Scenario
 
-#: Speed below which a command counts as reversing (m/s): the 1e-8 of Ipopt's relaxed
-#: bounds is not reversing.
-REVERSE_BELOW_MPS = -1e-3
-#: Forward-only starts other than the chosen plan clipped and the cold start:
-#: (name, v [m/s], omega [rad/s]) held over the horizon.
-FORWARD_STARTS = (("stand still", 0.0, 0.0), ("creep", 0.3, 0.0), ("straight", 1.0, 0.0),
-                  ("arc left", 0.3, 0.5), ("arc right", 0.3, -0.5))
 #: A forward plan whose summed collision slack exceeds this enters a safety disc (m^2).
 COLLISION_SLACK_M2 = 1e-6
 #: Runs reversing more than this count as reversing (issue 14's threshold).
@@ -91,25 +85,12 @@ class RunRetreat:
     series: dict              # per applied step: t, robot x/y, v, los; people x/y/r
 
 
-def _forward_starts(planner, obs, chosen: np.ndarray) -> list[tuple[str, np.ndarray]]:
-    inputs, _ = planner.layout.trajectory(chosen)
-    clipped = inputs.copy()
-    clipped[:, 0] = np.maximum(clipped[:, 0], 0.0)
-    starts = [("chosen, clipped", planner.start_from_inputs(obs, clipped)),
-              ("cold start", planner.cold_start(obs))]
-    for name, v, omega in FORWARD_STARTS:
-        held = inputs.copy()       # the rate (if free) as chosen; the motion held
-        held[:, 0], held[:, 1] = v, omega
-        starts.append((name, planner.start_from_inputs(obs, held)))
-    return starts
-
-
 def _search(planner, obs) -> Onset:
     chosen = planner.last_solution.copy()
     chosen_J, chosen_tracking, chosen_power = planner.objective(obs, chosen)
     best = (math.nan, math.nan, math.nan, math.nan, "none")
     solved = 0
-    for name, start in _forward_starts(planner, obs, chosen):
+    for name, start in planner.forward_starts(obs, chosen):
         w, success, _status = planner.resolve(obs, start, v_min_mps=0.0)
         if not success:
             continue

@@ -233,6 +233,13 @@ class PlannerSettings:
                                           "robot's projection on the path: the reference waits "
                                           "with it); the same for every method",
                                  choices=("clock", "progress"))
+    reverse_check: str = _f("off", "when a decision starts to reverse (v_0 < 0 after v >= 0: "
+                                   "'onset') or whenever it reverses ('always'), solve the "
+                                   "same horizon problem again with v >= 0 from seven starts "
+                                   "and take the forward plan if its objective is lower "
+                                   "(a search for a better optimum of the same problem; "
+                                   "docs/results.md); the same for every NMPC method",
+                            choices=("off", "onset", "always"))
     los_sharpness_per_m: float = _f(20.0, "slope of the smooth LOS indicator (sigmoid of the "
                                           "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
     blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "

@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from experiments import plots, retreat
+from orchestrator.inprocess import run_inprocess
 from orchestrator.scenario import load_scenario
+from services import protocol as p
 from services.planner.nmpc import NmpcPlanner
 from services.types import Command, Observation, Pose
 from tests.helpers import SCENARIOS
@@ -140,3 +142,24 @@ def test_cli_writes_the_result_and_refuses_a_method_without_an_nmpc(tmp_path):
     bad = subprocess.run(cmd[:5] + ["--method", "best_fixed_rate"], capture_output=True,
                          text=True, timeout=60, cwd=REPO)
     assert bad.returncode == 2 and "best_fixed_rate" in bad.stderr
+
+
+def test_reverse_check_takes_a_cheaper_forward_plan_and_changes_nothing_before():
+    """Scenario 2 seed 10: at step 242 the communication baseline starts to reverse
+    although a forward plan of its own problem is cheaper (cosim retreat, docs/results.md);
+    planner.reverse_check = 'onset' takes that plan instead."""
+    runs = {}
+    for mode in ("off", "onset"):
+        sc, _ = load_scenario(SCENARIOS / "scenario2.toml", [
+            ("seed", 10), ("planner.method", "comm_baseline"), ("planner.reverse_check", mode)])
+        runs[mode] = run_inprocess(sc, max_steps=250)
+    stats = {m: [msg for t, msg in r.messages if t == p.PLANNER_STATS] for m, r in runs.items()}
+    commands = {m: [msg for t, msg in r.messages if t == p.PLANNER_COMMAND] for m, r in runs.items()}
+    switched = [i for i, s in enumerate(stats["onset"]) if s["status"].startswith("forward:")]
+    assert switched, "no forward plan taken"
+    first = switched[0]
+    # Until then the check found reversing cheaper (or did not run): the same decisions.
+    strip = lambda ms: [{k: v for k, v in m.items() if k != "solve_ms"} for m in ms]  # noqa: E731
+    assert strip(commands["onset"][:first]) == strip(commands["off"][:first])
+    assert commands["off"][first]["v_mps"] < 0.0 <= commands["onset"][first]["v_mps"]
+    assert all(commands["onset"][i]["v_mps"] >= 0.0 for i in switched)

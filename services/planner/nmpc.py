@@ -159,6 +159,12 @@ def _problem_key(scenario: Scenario) -> str:
 
 
 _RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
+#: A command slower than this reverses (m/s): Ipopt's relaxed bounds give -1e-8.
+REVERSE_BELOW_MPS = -1e-3
+#: Forward-only starts of a reverse check besides the chosen plan with its speeds clipped
+#: at 0 and the cold start: (name, v [m/s], omega [rad/s]) held over the horizon.
+FORWARD_STARTS = (("stand still", 0.0, 0.0), ("creep", 0.3, 0.0), ("straight", 1.0, 0.0),
+                  ("arc left", 0.3, 0.5), ("arc right", 0.3, -0.5))
 
 
 @dataclass(frozen=True)
@@ -349,6 +355,13 @@ class NmpcPlanner:
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
                       and np.all(np.isfinite(lam_g)))
         success = success and finite
+        if success and self._should_check_reverse(obs, w):
+            t_check = time.perf_counter()
+            better = self._forward_alternative(obs, np.asarray(w, dtype=float).ravel())
+            solve_ms += (time.perf_counter() - t_check) * 1000.0
+            if better is not None:
+                w, lam_x, lam_g, name = better
+                status = f"forward:{name}"
         self.last_solution = np.asarray(w, dtype=float).ravel().copy()
         inputs, states = self.layout.trajectory(w)
         z0 = self._initial_state(obs)
@@ -403,6 +416,46 @@ class NmpcPlanner:
         total, quad, power = self._objective_fun(np.asarray(w, dtype=float), self._parameters(obs))
         return float(total), float(quad), float(power)
 
+    def forward_starts(self, obs: Observation, w: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        """Starts for a forward-only solve at ``obs``, given a plan ``w``: that plan with its
+        speeds clipped at 0, the cold start, and FORWARD_STARTS' held motions (the rates,
+        if free, as in ``w``)."""
+        inputs, _ = self.layout.trajectory(w)
+        clipped = inputs.copy()
+        clipped[:, 0] = np.maximum(clipped[:, 0], 0.0)
+        starts = [("chosen, clipped", self.start_from_inputs(obs, clipped)),
+                  ("cold start", self.cold_start(obs))]
+        for name, v, omega in FORWARD_STARTS:
+            held = inputs.copy()
+            held[:, 0], held[:, 1] = v, omega
+            starts.append((name, self.start_from_inputs(obs, held)))
+        return starts
+
+    def _should_check_reverse(self, obs: Observation, w) -> bool:
+        mode = self.scenario.planner.reverse_check
+        if mode == "off":
+            return False
+        inputs, _ = self.layout.trajectory(np.asarray(w, dtype=float).ravel())
+        reversing = inputs[0, 0] < REVERSE_BELOW_MPS
+        return reversing and (mode == "always" or obs.last_command.v_mps >= REVERSE_BELOW_MPS)
+
+    def _forward_alternative(self, obs: Observation, w: np.ndarray):
+        """planner.reverse_check: the best forward-only plan of forward_starts, if its
+        objective is below that of ``w``: (w, lam_x, lam_g, start name), else None."""
+        chosen_J = self.objective(obs, w)[0]
+        best = None
+        for name, start in self.forward_starts(obs, w):
+            result = self._resolve(obs, start, 0.0)
+            if not result[3]:
+                continue
+            J = self.objective(obs, result[0])[0]
+            if J < chosen_J and (best is None or J < best[0]):
+                best = (J, result, name)
+        if best is None:
+            return None
+        w_f, lam_x, lam_g = best[1][:3]
+        return w_f, lam_x, lam_g, best[2]
+
     def start_from_inputs(self, obs: Observation, inputs: np.ndarray) -> np.ndarray:
         """A decision vector from inputs u_0..u_{N-1} (N x nu, R in Gbps if free), the
         states rolled out from the observed state, the slacks 0."""
@@ -420,16 +473,21 @@ class NmpcPlanner:
         """The problem at ``obs`` solved cold (Ipopt, the cold options) from ``start``;
         with ``v_min_mps``, every stage's speed is also bounded below by it. Returns
         (w, success, status)."""
+        w, _lam_x, _lam_g, success, status = self._resolve(obs, start, v_min_mps)
+        return w, success, status
+
+    def _resolve(self, obs, start, v_min_mps):
         params = self._parameters(obs)
         lbx, ubx = self._variable_bounds(obs)
         if v_min_mps is not None:
             for j in range(self.N):
                 i = self.layout.input_copy_index(j, 0)
                 lbx[i] = max(lbx[i], v_min_mps)
-        w, _lam_x, _lam_g, success, status, _its = self._nlp_solve(
+        w, lam_x, lam_g, success, status, _its = self._nlp_solve(
             self._solver_cold, np.clip(start, lbx, ubx), np.zeros(self.n_w),
             np.zeros(self.n_g), lbx, ubx, params)
-        return np.asarray(w, dtype=float).ravel(), success, status
+        finite = bool(np.all(np.isfinite(w)))
+        return np.asarray(w, dtype=float).ravel(), lam_x, lam_g, success and finite, status
 
     # ------------------------------------------------------------------ solver calls
     def _nlp_solve(self, solver, x0, lam_x0, lam_g0, lbx, ubx, params):
