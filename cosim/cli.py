@@ -478,15 +478,16 @@ def build_parser() -> argparse.ArgumentParser:
                       help="snapshot times in seconds (default: spread over the runs)")
     plot.set_defaults(func=cmd_plot)
 
-    rt = sub.add_parser("retreat", help="is reversing a method's cheapest plan? a search at every reverse onset",
+    rt = sub.add_parser("retreat", help="is reversing (or waiting) a method's cheapest plan? a search at every onset",
                         description="Run a method in process on each scenario and seed; wherever its "
-                                    "NMPC starts to reverse, solve the same horizon problem again with "
-                                    "reversing forbidden (v >= 0) from several starts, and compare the "
-                                    "method's own objective J: a ratio J_forward / J_chosen above 1 "
-                                    "says reversing was the cheaper plan. Prints one row per scenario "
-                                    "and writes DIR/retreat.json; `cosim plot DIR` draws the robot's "
-                                    "bearing beside the people's shadows with the reverse segments "
-                                    "(experiments/retreat.py).")
+                                    "NMPC starts to reverse (or to slow below 0.1 m/s mid-course), "
+                                    "solve the same horizon problem again with v >= 0 (v >= 0.1 m/s) "
+                                    "from seven starts, and compare the method's own objective J: a "
+                                    "ratio J_moving / J_chosen above 1 says the chosen plan was the "
+                                    "cheaper one. Prints a row per scenario and kind of onset and "
+                                    "writes DIR/retreat.json; `cosim plot DIR` draws the robot's "
+                                    "bearing beside the people's shadows with the reverse and slow "
+                                    "segments (experiments/retreat.py).")
     rt.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario files (TOML)")
     rt.add_argument("--method", default="comm_baseline", choices=NMPC_METHODS,
                     help="the NMPC method to analyse (default comm_baseline)")

@@ -1046,12 +1046,13 @@ def shadow_bands(series: dict) -> tuple[np.ndarray, np.ndarray, list[tuple[np.nd
 def draw_retreat(axes, runs: Sequence[dict]) -> dict:
     """Left: for the lowest seed, the robot's bearing from the base station over time and
     each person's shadow (the band of bearings its blocking disc covers, drawn while the
-    person is nearer the base station than the robot), the reverse segments thick red and
-    the NLOS steps marked. A robot whose bearing stays just outside a band that sweeps
-    toward it is backing away from a shadow. Right: every reverse onset of every seed, the
-    method's objective of the best forward-only plan over that of the reversing plan it
-    chose (log scale; above 1: reversing was cheaper), by what makes the forward plan
-    dear. Returns what was drawn (for tests)."""
+    person is nearer the base station than the robot), the reverse segments thick red, the
+    slow ones (0 <= v < 0.1 m/s) thick orange and the NLOS steps marked. A robot whose
+    bearing stays just outside a band that sweeps toward it is backing away from a shadow
+    (or waiting for it). Right: every reverse and slow onset of every seed, the method's
+    objective of the best plan that keeps moving (v >= 0, resp. v >= 0.1 m/s) over that of
+    the plan it chose (log scale; above 1: the chosen plan was cheaper), by what makes the
+    moving plan dear. Returns what was drawn (for tests)."""
     from experiments import retreat
     run = min(runs, key=lambda r: r["seed"])
     ax = axes[0]
@@ -1064,6 +1065,8 @@ def draw_retreat(axes, runs: Sequence[dict]) -> dict:
     ax.plot(t, bearing, color="black", linewidth=1.2, label="robot")
     reverse = np.where(v < 0.0, bearing, np.nan)
     ax.plot(t, reverse, color="#d62728", linewidth=3.5, label="robot reversing")
+    slow = np.where((v >= 0.0) & (np.abs(v) < metrics.SLOW_SPEED_MPS), bearing, np.nan)
+    ax.plot(t, slow, color="#ff7f0e", linewidth=3.5, label="robot below 0.1 m/s")
     nlos = ~np.array(run["series"]["los"])
     ax.scatter(t[nlos], bearing[nlos], marker="x", color="#d62728", s=18, zorder=5, label="NLOS step")
     # The bearings the robot passes through, and a margin: where the shadows matter.
@@ -1081,19 +1084,23 @@ def draw_retreat(axes, runs: Sequence[dict]) -> dict:
     causes = (("forward plan enters a safety disc", lambda o: o["forward_collision_slack_m2"] > disc, "#d62728"),
               ("forward plan sends through a shadow", lambda o: o["forward_collision_slack_m2"] <= disc, "#1f77b4"))
     onsets = [(r["seed"], o) for r in runs for o in r["onsets"] if retreat.finite(o["ratio"])]
-    for label, test, colour in causes:
-        pts = [(seed, o["ratio"]) for seed, o in onsets if test(o)]
-        if pts:
-            seeds, ratios = zip(*pts)
-            ax.scatter(seeds, ratios, color=colour, s=22, label=f"{label} ({len(pts)})", zorder=3)
-            drawn[label] = ratios
+    kinds = (("reverse", "o", "reverse onset, v >= 0"), ("slow", "^", "slow onset, v >= 0.1 m/s"))
+    for kind, marker, kind_label in kinds:
+        for label, test, colour in causes:
+            pts = [(seed, o["ratio"]) for seed, o in onsets if o["kind"] == kind and test(o)]
+            if pts:
+                seeds, ratios = zip(*pts)
+                text = f"{kind_label}: {label} ({len(pts)})"
+                ax.scatter(seeds, ratios, color=colour, marker=marker, s=22, label=text,
+                           zorder=3, alpha=0.8)
+                drawn[text] = ratios
     ax.axhline(1.0, color="black", linewidth=0.8)
     ax.set_yscale("log")
     ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("seed")
-    ax.set_ylabel("J(best forward-only plan) / J(chosen reversing plan)")
+    ax.set_ylabel("J(best plan that keeps moving) / J(chosen plan)")
     unsolved = sum(1 for r in runs for o in r["onsets"] if not retreat.finite(o["ratio"]))
-    ax.set_title(f"every reverse onset, {len(runs)} seeds"
+    ax.set_title(f"every reverse and slow onset, {len(runs)} seeds"
                  + (f" ({unsolved} with no forward plan solved)" if unsolved else ""), fontsize=10)
     ax.grid(True, alpha=0.3, which="both")
     if drawn:

@@ -22,6 +22,11 @@ optimum than a forward plan). The power share of J_forward says why (a shadow ah
 R = psi). A search over starts bounds, it does not prove: a forward plan cheaper than all
 of these may exist.
 
+The same search runs at every onset of a *slow* stretch mid-course (a command with
+0 <= v_0 < 0.1 m/s after one with |v| >= 0.1 m/s, farther than 0.5 m from start and goal:
+orchestrator/metrics.py's "below 0.1 m/s mid-course"), with v_j >= 0.1 m/s instead: is
+stopping or creeping the method's cheapest plan there?
+
 Each run also keeps the series the figure needs (`cosim plot DIR`: the robot's bearing
 from the base station beside every person's shadow, with the reverse segments marked).
 """
@@ -39,7 +44,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from orchestrator.inprocess import run_inprocess
-from orchestrator.metrics import group_by_step
+from orchestrator.metrics import NEAR_ENDPOINT_M, SLOW_SPEED_MPS, group_by_step
 from orchestrator.scenario import load_scenario
 from services import protocol as p
 from services.planner.nmpc import REVERSE_BELOW_MPS
@@ -48,12 +53,15 @@ from services.settings import Scenario
 
 #: A forward plan whose summed collision slack exceeds this enters a safety disc (m^2).
 COLLISION_SLACK_M2 = 1e-6
-#: Runs reversing more than this count as reversing (issue 14's threshold).
+#: Runs reversing more than this, or slower than 0.1 m/s mid-course for longer than that,
+#: are past issue 14's limits.
 REVERSE_LIMIT_M = 0.3
+SLOW_LIMIT_S = 3.0
 
 
 @dataclass(frozen=True)
 class Onset:
+    kind: str                 # 'reverse' (searched with v >= 0) or 'slow' (v >= SLOW_SPEED_MPS)
     step: int
     x_m: float
     y_m: float
@@ -78,6 +86,7 @@ class RunRetreat:
     method: str
     seed: int
     reverse_m: float
+    slow_away_s: float
     duration_s: float
     reached_goal: bool
     nlos_tx_steps: int
@@ -85,20 +94,21 @@ class RunRetreat:
     series: dict              # per applied step: t, robot x/y, v, los; people x/y/r
 
 
-def _search(planner, obs) -> Onset:
+def _search(planner, obs, kind: str) -> Onset:
+    floor = 0.0 if kind == "reverse" else SLOW_SPEED_MPS
     chosen = planner.last_solution.copy()
     chosen_J, chosen_tracking, chosen_power = planner.objective(obs, chosen)
     best = (math.nan, math.nan, math.nan, math.nan, "none")
     solved = 0
-    for name, start in planner.forward_starts(obs, chosen):
-        w, success, _status = planner.resolve(obs, start, v_min_mps=0.0)
+    for name, start in planner.forward_starts(obs, chosen, v_floor_mps=floor):
+        w, success, _status = planner.resolve(obs, start, v_min_mps=floor)
         if not success:
             continue
         solved += 1
         J, tracking, power = planner.objective(obs, w)
         if not best[0] <= J:      # nan-safe: the first success replaces nan
             best = (J, tracking, power, _collision_slack(planner, w), name)
-    return Onset(step=obs.step, x_m=obs.pose.x_m, y_m=obs.pose.y_m, chosen_J=chosen_J,
+    return Onset(kind=kind, step=obs.step, x_m=obs.pose.x_m, y_m=obs.pose.y_m, chosen_J=chosen_J,
                  chosen_tracking_J=chosen_tracking, chosen_power_J=chosen_power,
                  forward_J=best[0], forward_tracking_J=best[1], forward_power_J=best[2],
                  forward_collision_slack_m2=best[3], forward_start=best[4], forward_solved=solved)
@@ -122,18 +132,28 @@ def analyse_run(scenario: Scenario) -> RunRetreat:
     onsets: list[Onset] = []
     make_step = planner.make_step
 
+    (sx, sy), (gx, gy) = scenario.robot.start[:2], scenario.robot.goal
+
     def observed(obs, *args, **kwargs):
         out = make_step(obs, *args, **kwargs)
-        if (out.command.v_mps < REVERSE_BELOW_MPS <= obs.last_command.v_mps
-                and planner.last_solution is not None):
-            onsets.append(_search(planner, obs))
+        v, v_last = out.command.v_mps, obs.last_command.v_mps
+        x, y = obs.pose.x_m, obs.pose.y_m
+        mid_course = (math.hypot(x - sx, y - sy) > NEAR_ENDPOINT_M
+                      and math.hypot(x - gx, y - gy) > NEAR_ENDPOINT_M)
+        if planner.last_solution is None:
+            return out
+        if v < REVERSE_BELOW_MPS <= v_last:
+            onsets.append(_search(planner, obs, "reverse"))
+        elif mid_course and REVERSE_BELOW_MPS <= v < SLOW_SPEED_MPS <= abs(v_last):
+            onsets.append(_search(planner, obs, "slow"))
         return out
 
     planner.make_step = observed
     run = run_inprocess(scenario, components=components)
     s = run.summary
     return RunRetreat(scenario=scenario.name, method=scenario.planner.method, seed=scenario.seed,
-                      reverse_m=float(s["reverse_m"]), duration_s=float(s["duration_s"]),
+                      reverse_m=float(s["reverse_m"]), slow_away_s=float(s["slow_away_s"]),
+                      duration_s=float(s["duration_s"]),
                       reached_goal=bool(s["reached_goal"]), nlos_tx_steps=int(s["nlos_tx_steps"]),
                       onsets=tuple(onsets), series=_series(scenario, run.messages))
 
@@ -200,16 +220,20 @@ def analyse(paths: Sequence[str], seeds: Sequence[int], overrides: Sequence[tupl
 def table(results: Sequence[dict]) -> list[dict]:
     """One row per scenario: how many runs reverse, and what the search found at their onsets."""
     rows = []
-    for name in dict.fromkeys(r["scenario"] for r in results):
+    for name, kind in ((n, k) for n in dict.fromkeys(r["scenario"] for r in results)
+                       for k in ("reverse", "slow")):
         runs = [r for r in results if r["scenario"] == name]
-        onsets = [o for r in runs for o in r["onsets"]]
+        onsets = [o for r in runs for o in r["onsets"] if o["kind"] == kind]
         ratios = np.array([o["ratio"] for o in onsets if finite(o["ratio"])])
         share = np.array([o["forward_power_J"] / o["forward_J"] for o in onsets
                           if finite(o["forward_J"]) and o["forward_J"] > 0])
         rows.append({
-            "scenario": name, "method": runs[0]["method"], "runs": len(runs),
-            "reversing_runs": sum(r["reverse_m"] > REVERSE_LIMIT_M for r in runs),
-            "reverse_m_mean": float(np.mean([r["reverse_m"] for r in runs])),
+            "scenario": name, "method": runs[0]["method"], "kind": kind, "runs": len(runs),
+            # Runs past issue 14's limits: > 0.3 m reversed, or > 3 s slow mid-course.
+            "runs_over_limit": (sum(r["reverse_m"] > REVERSE_LIMIT_M for r in runs) if kind == "reverse"
+                                else sum(r["slow_away_s"] > SLOW_LIMIT_S for r in runs)),
+            "mean": float(np.mean([r["reverse_m" if kind == "reverse" else "slow_away_s"]
+                                   for r in runs])),
             "onsets": len(onsets),
             "onsets_unsolved": sum(1 for o in onsets if not finite(o["forward_J"])),
             "forward_in_safety_disc": sum(1 for o in onsets if finite(o["forward_J"])
@@ -223,13 +247,15 @@ def table(results: Sequence[dict]) -> list[dict]:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'scenario':<12} {'method':<15} {'runs':>4} {'reverse>0.3m':>12} {'mean rev m':>10} "
+    head = (f"{'scenario':<12} {'method':<15} {'onset':<8} {'runs over limit':>15} {'mean':>9} "
             f"{'onsets':>6} {'fwd dearer':>10} {'median ratio':>12} {'min ratio':>9} "
             f"{'fwd power share':>15} {'fwd hits a disc':>15}")
     lines = [head]
     for r in rows:
-        lines.append(f"{r['scenario']:<12} {r['method']:<15} {r['runs']:>4} {r['reversing_runs']:>12} "
-                     f"{r['reverse_m_mean']:>10.2f} {r['onsets']:>6} "
+        unit = "m rev." if r["kind"] == "reverse" else "s slow"
+        lines.append(f"{r['scenario']:<12} {r['method']:<15} {r['kind']:<8} "
+                     f"{r['runs_over_limit']:>9}/{r['runs']:<5} {r['mean']:>5.2f} {unit:<4}"
+                     f"{r['onsets']:>6} "
                      f"{r['forward_dearer']:>4}/{r['onsets'] - r['onsets_unsolved']:<5} "
                      f"{r['ratio_median']:>12.2f} {r['ratio_min']:>9.2f} "
                      f"{r['forward_power_share_median']:>15.2f} {r['forward_in_safety_disc']:>15}")

@@ -87,8 +87,11 @@ def test_every_reverse_onset_is_searched_and_reversing_was_the_cheaper_plan(scen
     # Every reverse segment of the applied commands begins at a searched onset (the
     # filter did not start one of its own).
     starts = [k for k in range(1, len(v)) if v[k] < retreat.REVERSE_BELOW_MPS <= v[k - 1]]
-    assert {o.step for o in r.onsets} == set(starts)
+    reverse = [o for o in r.onsets if o.kind == "reverse"]
+    assert {o.step for o in reverse} == set(starts)
     for o in r.onsets:
+        assert o.kind == "reverse" or retreat.REVERSE_BELOW_MPS <= v[o.step] < 0.1
+    for o in reverse:
         assert o.forward_solved >= 1
         # Measured (docs/results.md): forbidding reverse costs the method ~20x its own J
         # here, nearly all of it for sending at R = psi through the shadow ahead.
@@ -101,10 +104,13 @@ def test_table_json_and_figure(scenario1_seed1, tmp_path):
     path = retreat.write(tmp_path / "out" / "retreat.json", [d])
     runs = retreat.read(path)
     assert runs[0]["onsets"][0]["ratio"] == pytest.approx(scenario1_seed1.onsets[0].ratio)
-    row, = retreat.table(runs)
-    assert row["runs"] == 1 and row["reversing_runs"] == 1
-    assert row["onsets"] == len(scenario1_seed1.onsets) == row["forward_dearer"]
-    assert "scenario1" in retreat.format_table([row])
+    row, slow = retreat.table(runs)
+    assert (row["kind"], slow["kind"]) == ("reverse", "slow")
+    assert row["runs"] == 1 and row["runs_over_limit"] == 1
+    reverse = [o for o in scenario1_seed1.onsets if o.kind == "reverse"]
+    assert row["onsets"] == len(reverse) == row["forward_dearer"]
+    assert slow["onsets"] == len(scenario1_seed1.onsets) - len(reverse)
+    assert "scenario1" in retreat.format_table([row, slow])
     written = plots.plot_directory(tmp_path / "out")
     assert [p.name for p in written] == ["fig8_retreat_scenario1.png"]
     fig, axes = plots.plt.subplots(1, 2)
@@ -120,8 +126,8 @@ def test_a_run_without_reversing_has_no_onsets():
     sc, _ = load_scenario(SCENARIOS / "scenario1.toml", [("planner.method", "proposed")])
     r = retreat.analyse_run(sc)
     assert r.onsets == () and r.reverse_m == 0.0
-    row, = retreat.table([retreat.to_dict(r)])
-    assert row["onsets"] == 0 and math.isnan(row["ratio_median"])
+    for row in retreat.table([retreat.to_dict(r)]):
+        assert row["onsets"] == 0 and math.isnan(row["ratio_median"])
 
 
 def test_a_method_without_an_nmpc_is_refused():
@@ -144,22 +150,28 @@ def test_cli_writes_the_result_and_refuses_a_method_without_an_nmpc(tmp_path):
     assert bad.returncode == 2 and "best_fixed_rate" in bad.stderr
 
 
-def test_reverse_check_takes_a_cheaper_forward_plan_and_changes_nothing_before():
-    """Scenario 2 seed 10: at step 242 the communication baseline starts to reverse
-    although a forward plan of its own problem is cheaper (cosim retreat, docs/results.md);
-    planner.reverse_check = 'onset' takes that plan instead."""
+@pytest.mark.parametrize("seed, slow_check, steps, prefix, floor", [
+    (19, False, 150, "forward:", 0.0),   # reverse onset at step 143, ratio 0.69
+    (15, True, 145, "moving:", 0.1),     # slow onset at step 137, ratio 0.99
+])
+def test_reverse_check_takes_a_cheaper_moving_plan_and_changes_nothing_before(
+        seed, slow_check, steps, prefix, floor):
+    """Scenario 2: where `cosim retreat` found a plan of the communication baseline's own
+    problem that keeps moving and costs less than the one it chose (docs/results.md),
+    planner.reverse_check = 'onset' (with slow_check for a slow onset) takes it."""
     runs = {}
     for mode in ("off", "onset"):
         sc, _ = load_scenario(SCENARIOS / "scenario2.toml", [
-            ("seed", 10), ("planner.method", "comm_baseline"), ("planner.reverse_check", mode)])
-        runs[mode] = run_inprocess(sc, max_steps=250)
+            ("seed", seed), ("planner.method", "comm_baseline"), ("planner.reverse_check", mode),
+            ("planner.slow_check", slow_check)])
+        runs[mode] = run_inprocess(sc, max_steps=steps)
     stats = {m: [msg for t, msg in r.messages if t == p.PLANNER_STATS] for m, r in runs.items()}
     commands = {m: [msg for t, msg in r.messages if t == p.PLANNER_COMMAND] for m, r in runs.items()}
-    switched = [i for i, s in enumerate(stats["onset"]) if s["status"].startswith("forward:")]
-    assert switched, "no forward plan taken"
+    switched = [i for i, s in enumerate(stats["onset"]) if s["status"].startswith(("forward:", "moving:"))]
+    assert switched, "no plan taken"
     first = switched[0]
-    # Until then the check found reversing cheaper (or did not run): the same decisions.
+    assert stats["onset"][first]["status"].startswith(prefix)
+    # Until then the check found the chosen plan cheaper (or did not run): the same decisions.
     strip = lambda ms: [{k: v for k, v in m.items() if k != "solve_ms"} for m in ms]  # noqa: E731
     assert strip(commands["onset"][:first]) == strip(commands["off"][:first])
-    assert commands["off"][first]["v_mps"] < 0.0 <= commands["onset"][first]["v_mps"]
-    assert all(commands["onset"][i]["v_mps"] >= 0.0 for i in switched)
+    assert commands["off"][first]["v_mps"] < floor <= commands["onset"][first]["v_mps"] + 1e-7

@@ -161,6 +161,10 @@ def _problem_key(scenario: Scenario) -> str:
 _RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
 #: A command slower than this reverses (m/s): Ipopt's relaxed bounds give -1e-8.
 REVERSE_BELOW_MPS = -1e-3
+#: planner.slow_check: below this speed, farther than this from start and goal, the robot
+#: is slow mid-course (the same limits as orchestrator/metrics.py's slow_away_s).
+SLOW_FLOOR_MPS = 0.1
+SLOW_NEAR_ENDPOINT_M = 0.5
 #: Forward-only starts of a reverse check besides the chosen plan with its speeds clipped
 #: at 0 and the cold start: (name, v [m/s], omega [rad/s]) held over the horizon.
 FORWARD_STARTS = (("stand still", 0.0, 0.0), ("creep", 0.3, 0.0), ("straight", 1.0, 0.0),
@@ -355,13 +359,14 @@ class NmpcPlanner:
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(lam_x))
                       and np.all(np.isfinite(lam_g)))
         success = success and finite
-        if success and self._should_check_reverse(obs, w):
+        floor = self._moving_floor(obs, w) if success else None
+        if floor is not None:
             t_check = time.perf_counter()
-            better = self._forward_alternative(obs, np.asarray(w, dtype=float).ravel())
+            better = self._forward_alternative(obs, np.asarray(w, dtype=float).ravel(), floor)
             solve_ms += (time.perf_counter() - t_check) * 1000.0
             if better is not None:
                 w, lam_x, lam_g, name = better
-                status = f"forward:{name}"
+                status = f"{'forward' if floor == 0.0 else 'moving'}:{name}"
         self.last_solution = np.asarray(w, dtype=float).ravel().copy()
         inputs, states = self.layout.trajectory(w)
         z0 = self._initial_state(obs)
@@ -416,13 +421,14 @@ class NmpcPlanner:
         total, quad, power = self._objective_fun(np.asarray(w, dtype=float), self._parameters(obs))
         return float(total), float(quad), float(power)
 
-    def forward_starts(self, obs: Observation, w: np.ndarray) -> list[tuple[str, np.ndarray]]:
-        """Starts for a forward-only solve at ``obs``, given a plan ``w``: that plan with its
-        speeds clipped at 0, the cold start, and FORWARD_STARTS' held motions (the rates,
-        if free, as in ``w``)."""
+    def forward_starts(self, obs: Observation, w: np.ndarray,
+                       v_floor_mps: float = 0.0) -> list[tuple[str, np.ndarray]]:
+        """Starts for a solve at ``obs`` with speeds of at least ``v_floor_mps``, given a
+        plan ``w``: that plan with its speeds clipped at the floor, the cold start, and
+        FORWARD_STARTS' held motions (the rates, if free, as in ``w``)."""
         inputs, _ = self.layout.trajectory(w)
         clipped = inputs.copy()
-        clipped[:, 0] = np.maximum(clipped[:, 0], 0.0)
+        clipped[:, 0] = np.maximum(clipped[:, 0], v_floor_mps)
         starts = [("chosen, clipped", self.start_from_inputs(obs, clipped)),
                   ("cold start", self.cold_start(obs))]
         for name, v, omega in FORWARD_STARTS:
@@ -431,21 +437,31 @@ class NmpcPlanner:
             starts.append((name, self.start_from_inputs(obs, held)))
         return starts
 
-    def _should_check_reverse(self, obs: Observation, w) -> bool:
-        mode = self.scenario.planner.reverse_check
-        if mode == "off":
-            return False
+    def _moving_floor(self, obs: Observation, w) -> float | None:
+        """planner.reverse_check: the speed floor of the search this decision triggers
+        (0 at a reverse onset, SLOW_FLOOR_MPS at a slow onset mid-course with
+        planner.slow_check), or None."""
+        pl = self.scenario.planner
+        if pl.reverse_check == "off":
+            return None
         inputs, _ = self.layout.trajectory(np.asarray(w, dtype=float).ravel())
-        reversing = inputs[0, 0] < REVERSE_BELOW_MPS
-        return reversing and (mode == "always" or obs.last_command.v_mps >= REVERSE_BELOW_MPS)
+        v, v_last = inputs[0, 0], obs.last_command.v_mps
+        if v < REVERSE_BELOW_MPS and (pl.reverse_check == "always" or v_last >= REVERSE_BELOW_MPS):
+            return 0.0
+        if pl.slow_check and REVERSE_BELOW_MPS <= v < SLOW_FLOOR_MPS <= abs(v_last):
+            p = np.array([obs.pose.x_m, obs.pose.y_m])
+            if min(np.hypot(*(p - self._ref_start)), np.hypot(*(p - self._goal))) > SLOW_NEAR_ENDPOINT_M:
+                return SLOW_FLOOR_MPS
+        return None
 
-    def _forward_alternative(self, obs: Observation, w: np.ndarray):
-        """planner.reverse_check: the best forward-only plan of forward_starts, if its
-        objective is below that of ``w``: (w, lam_x, lam_g, start name), else None."""
+    def _forward_alternative(self, obs: Observation, w: np.ndarray, floor_mps: float):
+        """planner.reverse_check: the best plan of forward_starts with speeds of at least
+        ``floor_mps``, if its objective is below that of ``w``: (w, lam_x, lam_g, start
+        name), else None."""
         chosen_J = self.objective(obs, w)[0]
         best = None
-        for name, start in self.forward_starts(obs, w):
-            result = self._resolve(obs, start, 0.0)
+        for name, start in self.forward_starts(obs, w, v_floor_mps=floor_mps):
+            result = self._resolve(obs, start, floor_mps)
             if not result[3]:
                 continue
             J = self.objective(obs, result[0])[0]
