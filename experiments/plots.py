@@ -1081,8 +1081,8 @@ def draw_retreat(axes, runs: Sequence[dict]) -> dict:
     ax = axes[1]
     drawn = {}
     disc = retreat.COLLISION_SLACK_M2
-    causes = (("forward plan enters a safety disc", lambda o: o["forward_collision_slack_m2"] > disc, "#d62728"),
-              ("forward plan sends through a shadow", lambda o: o["forward_collision_slack_m2"] <= disc, "#1f77b4"))
+    causes = (("the moving plan enters a safety disc", lambda o: o["forward_collision_slack_m2"] > disc, "#d62728"),
+              ("it sends through a shadow", lambda o: o["forward_collision_slack_m2"] <= disc, "#1f77b4"))
     onsets = [(r["seed"], o) for r in runs for o in r["onsets"] if retreat.finite(o["ratio"])]
     kinds = (("reverse", "o", "reverse onset, v >= 0"), ("slow", "^", "slow onset, v >= 0.1 m/s"))
     for kind, marker, kind_label in kinds:
