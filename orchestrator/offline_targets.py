@@ -4,8 +4,8 @@ The whole-mission problem (services/planner/offline.py) must arrive when the pro
 method arrives and deliver as much, so that it bounds the proposed NMPC from below on the
 same terms. With planner.offline_arrival_s = 0 (the default) a run first performs the
 proposed method's run of the same scenario and seed in-process (orchestrator/
-inprocess.py: the same messages as the multi-process run) and writes its time to goal and
-final buffer into the scenario, which the run then records: the targets are part of the
+inprocess.py: the same messages as the multi-process run) and writes its time to goal,
+final buffer and lost data into the scenario, which the run then records: the targets are part of the
 run's parameters, and a user can also give them by hand.
 """
 
@@ -43,4 +43,4 @@ def with_targets_of(scenario: Scenario, summary: dict) -> Scenario:
                          "arrival time to match; set planner.offline_arrival_s by hand")
     return scenario.replace(planner=dataclasses.replace(
         scenario.planner, offline_arrival_s=summary["duration_s"],
-        offline_final_buffer_Mb=summary["final_buffer_Mb"]))
+        offline_final_buffer_Mb=summary["final_buffer_Mb"], offline_lost_Mb=summary["lost_Mb"]))

@@ -324,6 +324,11 @@ class PlannerSettings:
                                              "much buffered (set with offline_arrival_s = 0 to the "
                                              "proposed run's final buffer: it delivers as much)",
                                         lo=0.0, hi=1e12)
+    offline_lost_Mb: float = _f(0.0, "offline_optimum: the plan may lose at most this much to "
+                                     "overflow, and then delivers correspondingly less from its "
+                                     "buffer (set with offline_arrival_s = 0 to the proposed "
+                                     "run's lost data: under power_policy 'clip' a long shadow "
+                                     "can leave no way to avoid overflow)", lo=0.0, hi=1e12)
     cold_max_iterations: int = _f(1000, "iteration limit of a cold solve (the first step or "
                                         "after reset()): from no warm start the nonconvex "
                                         "problem can need a few hundred iterations",

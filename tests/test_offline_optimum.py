@@ -10,7 +10,7 @@ import pytest
 
 from orchestrator import metrics
 from orchestrator.inprocess import run_inprocess
-from orchestrator.offline_targets import with_offline_targets
+from orchestrator.offline_targets import with_offline_targets, with_targets_of
 from services.planner.nmpc import NmpcPlanner
 from services.planner.offline import OfflineOptimumPlanner, obstacle_trajectories
 from services.types import Command, Observation, Pose
@@ -90,3 +90,67 @@ def test_progress_indexed_reference_starts_at_the_robots_projection_on_the_path(
     assert ref[:, 1] == pytest.approx(5.0)
     clock = NmpcPlanner(scenario(planner={"horizon": 5})).reference_positions(obs)
     assert clock[0, 0] == pytest.approx(0.5 + 0.8 * 4.0)   # the clock ran on
+
+
+def _short_targets(seed: int = 1):
+    proposed = _run("proposed", seed)
+    sc = scenario(**SHORT, seed=seed, planner={"method": "offline_optimum", "horizon": 20})
+    K = proposed.summary["steps"]
+    return sc, K, proposed.summary["final_buffer_Mb"]
+
+
+def test_the_bound_arrives_at_step_K_without_a_dash():
+    """Outside goal_tolerance + m_a before K, inside goal_tolerance - m_a at K: the last
+    step covers 2 m_a, so the bound may arrive as slowly as 0.2 m/s. (With half the
+    tolerance at K it had to arrive at 1.05 m/s, which cost it kinetic energy.)"""
+    from services.planner import offline
+    sc, K, final_buffer = _short_targets()
+    plan = offline.solve(sc, K, final_buffer)
+    assert plan.success
+    d = np.hypot(*(plan.states[:, :2] - np.array(sc.robot.goal)).T)
+    tol, m = sc.robot.goal_tolerance_m, offline.ARRIVAL_MARGIN_M
+    assert np.all(d[:K] >= tol + m - 1e-6) and d[K] <= tol - m + 1e-6
+    assert plan.inputs[K - 1, 0] < 0.8
+
+
+def test_a_problem_that_does_not_converge_is_solved_again_without_the_extra_clearance(monkeypatch):
+    from services.planner import offline
+    sc, K, final_buffer = _short_targets()
+    calls = []
+    real = offline._solve
+
+    def first_fails(*args):
+        calls.append(args[-1])
+        plan = real(*args)
+        return dataclasses.replace(plan, success=False) if len(calls) == 1 else plan
+
+    monkeypatch.setattr(offline, "_solve", first_fails)
+    plan = offline.solve(sc, K, final_buffer)
+    assert calls == [offline.EXTRA_CLEARANCE_M, 0.0]
+    assert plan.success and plan.status.endswith(":retry")
+
+
+def test_under_clip_a_robot_starting_in_a_shadow_has_a_bound():
+    """Under 'clip' the radio sends min(R, R^P_max): the bound's sent rate S <= R follows
+    the world, so a shadow over the start (where the commanded rate, rate-limited from
+    psi, cannot drop to R^P_max within five steps) no longer makes the problem infeasible."""
+    shadowed = dict(SHORT, obstacles=[{"position": [0.25, 2.5], "velocity": [0.0, 0.0],
+                                       "noise_std_m": 0.0}])
+    runs = {}
+    for method in ("proposed", "offline_optimum"):
+        sc = scenario(**shadowed, seed=1, channel={"power_policy": "clip"},
+                      planner={"method": method, "horizon": 20})
+        runs[method] = run_inprocess(sc)
+    p, o = runs["proposed"].summary, runs["offline_optimum"].summary
+    assert p["nlos_steps"] >= 1 and runs["proposed"].messages   # the start is shadowed
+    status = next(m["status"] for t, m in runs["offline_optimum"].messages if t == "planner/stats")
+    assert status == "offline_optimum:Solve_Succeeded", status
+    assert o["steps"] == p["steps"] and o["total_energy_J"] <= p["total_energy_J"]
+    assert o["sent_Mb"] >= p["sent_Mb"] - 1.0
+
+
+def test_the_targets_include_the_proposed_runs_lost_data():
+    sc = scenario(**SHORT, seed=1, planner={"method": "offline_optimum"})
+    summary = {"reached_goal": True, "duration_s": 7.3, "final_buffer_Mb": 120.0, "lost_Mb": 42.0}
+    pl = with_targets_of(sc, summary).planner
+    assert (pl.offline_arrival_s, pl.offline_final_buffer_Mb, pl.offline_lost_Mb) == (7.3, 120.0, 42.0)

@@ -15,10 +15,14 @@ Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
           e^b_k >= omega_k (omega_k - omega_{k-1}) / dt, e^b_k >= 0
           e^r_k >= +-v_k, e^r_k >= +-b omega_k                  (epigraph of max(|v|, |b omega|))
           u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max     (u_{-1} = [0, 0, psi])
-          R_k <= R^P_max(E[gamma](p_k, k))          (power policy 'clip' only, see below)
-          0 <= L_k <= L_max - m_L,   L_K <= L_K^target + s,  s >= 0, cost DELIVERY_PENALTY s
+          under power policy 'clip': the radio sends S_k <= R_k, S_k <= R^P_max(E[gamma](p_k, k))
+          (the world's min), and S_k replaces R_k in the buffer and in P_T
+          0 <= L_k <= L_max - m_L,   L_K + sum_k o_k <= L_K^target + O^target + s,
+          s >= 0, cost DELIVERY_PENALTY s (delivered at least as much)
+          o_k >= 0, sum_k o_k <= O^target  (overflow, subtracted from L_{k+1}; only when the
+                                            proposed run lost O^target > 0)
           |p_k - c_o(k)|^2 >= (r_safe + m_c)^2,  p_k in the workspace   (k >= 1)
-          |p_k - goal| >= goal_tolerance (k < K),  |p_K - goal| <= goal_tolerance / 2
+          |p_k - goal| >= goal_tolerance + m_a (k < K),  |p_K - goal| <= goal_tolerance - m_a
 
 Under the default power policy 'report' the proposed method may send above P_max and pays
 the energy (a power violation); the bound is held to the same terms, so above P_max is
@@ -70,9 +74,13 @@ REGULARISATION = 1e-4
 #: constraints, and on the filter's own boundary (r_safe + safety.margin_m) the HOCBF
 #: corrects every step it approaches, which moves the robot off its plan.
 EXTRA_CLEARANCE_M = 0.05
-#: Outside goal_tolerance_m + this before step K, so that a centimetre off the plan does
-#: not end the run a step early.
-ARRIVAL_MARGIN_M = 0.03
+#: m_a: outside goal_tolerance_m + m_a before step K and inside goal_tolerance_m - m_a at
+#: K, so that a few millimetres off the plan do not end the run a step early or late. The
+#: last step must then cover 2 m_a, i.e. arrive at >= 2 m_a / dt = 0.2 m/s; wider margins
+#: force a dash the proposed run does not make (it creeps in at 0.1-0.4 m/s): with 3 cm
+#: outside and half the tolerance inside, the bound had to arrive at 1.05 m/s, which cost
+#: it kinetic energy and made the problem infeasible in two random scenarios.
+ARRIVAL_MARGIN_M = 0.01
 #: Slope of the LOS blend in this problem (the NMPC's planner.los_sharpness_per_m is 20):
 #: solved once, offline, it can afford a blend closer to the world's hard LOS/NLOS.
 LOS_SHARPNESS_PER_M = 60.0
@@ -132,15 +140,34 @@ class OfflinePlan:
     solve_ms: float
 
 
-def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan:
-    """The whole-mission problem of the module docstring for K = ``steps``."""
+def solve(scenario: Scenario, steps: int, final_buffer_Mb: float,
+          lost_Mb: float = 0.0) -> OfflinePlan:
+    """The whole-mission problem of the module docstring for K = ``steps``.
+
+    Solved with the clearance r_safe + collision_margin_m + EXTRA_CLEARANCE_M first; if
+    Ipopt does not converge, once more with EXTRA_CLEARANCE_M = 0 (status '...:retry'):
+    where the proposed run passed between people through a gap the extra 5 cm closes, the
+    first problem is infeasible along the proposed path (measured: one of 20 random
+    scenarios). The longer of the two solve times is not hidden: solve_ms is their sum."""
     threads.use_one_thread()
+    obstacles = obstacle_trajectories(scenario, steps)
+    guess = proposed_rollout(scenario, obstacles)
+    plan = _solve(scenario, steps, final_buffer_Mb, lost_Mb, obstacles, guess, EXTRA_CLEARANCE_M)
+    if plan.success:
+        return plan
+    retry = _solve(scenario, steps, final_buffer_Mb, lost_Mb, obstacles, guess, 0.0)
+    return dataclasses.replace(retry, status=f"{retry.status}:retry",
+                               solve_ms=plan.solve_ms + retry.solve_ms)
+
+
+def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: float,
+           obstacles: list, guess: tuple[np.ndarray, np.ndarray],
+           extra_clearance_m: float) -> OfflinePlan:
     sc, pl, rb = scenario, scenario.planner, scenario.robot
     dt, K, psi_Gbps = sc.dt_s, steps, sc.buffer.psi_Mbps / 1000.0
     model = NmpcPlanner(sc.replace(planner=dataclasses.replace(
         pl, method="proposed", horizon=2, los_sharpness_per_m=LOS_SHARPNESS_PER_M)))
-    obstacles = obstacle_trajectories(sc, K)
-    guess_z, guess_u = proposed_rollout(sc, obstacles)
+    guess_z, guess_u = guess
 
     opti = ca.Opti()
     Z = opti.variable(4, K + 1)
@@ -151,18 +178,37 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
     m, inertia = rb.mass_kg, rb.inertia_kgm2
     rolling = 2.0 * rb.friction_mu * rb.mass_kg * rb.gravity_mps2
     x_min, x_max, y_min, y_max = sc.workspace
-    keep_out = sc.safety.r_safe_m + pl.collision_margin_m + EXTRA_CLEARANCE_M
+    keep_out = sc.safety.r_safe_m + pl.collision_margin_m + extra_clearance_m
     blocking = [o.radius_m + pl.blocking_margin_m for o in sc.obstacles]
     cap_Mb = max(sc.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
 
+    # Overflow o_k >= 0 (Mb lost at step k), only when the proposed run lost data: then
+    # sum o_k <= its loss, and the delivery row below counts what was lost as not sent.
+    overflow = opti.variable(1, K) if lost_Mb > 0.0 else None
+    if overflow is not None:
+        opti.subject_to(overflow >= 0)
+        opti.subject_to(ca.sum2(overflow) <= lost_Mb)
+        opti.set_initial(overflow, 0.0)
+    # Under 'clip' the radio sends S_k = min(R_k, R^P_max) of the commanded rate R_k (the
+    # world's rule): S is a variable with S_k <= R_k and S_k <= R^P_max, and the buffer and
+    # the power follow S. (Bounding the commanded R_k by R^P_max instead, with its rate
+    # limit of 0.1 Gbps per step from R_{-1} = psi, made the problem infeasible whenever the
+    # robot met a shadow within its first five steps: 10 of 20 random scenarios.)
+    clip = sc.channel.power_policy == "clip"
+    sent = opti.variable(1, K) if clip else None
+    if clip:
+        opti.subject_to(sent >= 0)
+        opti.set_initial(sent, np.minimum(guess_u[:, 2] / 1000.0, model.rate_max_Gbps))
     opti.subject_to(Z[:, 0] == ca.DM([*rb.start, sc.buffer.initial_Mb]))
     objective = 0
     for k in range(K):
         z, u = Z[:, k], U[:, k]
+        rate = sent[k] if clip else u[2]
         before = u_prev if k == 0 else U[:, k - 1]
         opti.subject_to(Z[:, k + 1] == ca.vertcat(
             z[0] + u[0] * ca.cos(z[2]) * dt, z[1] + u[0] * ca.sin(z[2]) * dt,
-            z[2] + u[1] * dt, z[3] + (sc.buffer.psi_Mbps - 1000.0 * u[2]) * dt))
+            z[2] + u[1] * dt, z[3] + (sc.buffer.psi_Mbps - 1000.0 * rate) * dt
+            - (overflow[k] if overflow is not None else 0.0)))
         opti.subject_to(opti.bounded(model.input_lo, u, model.input_hi))
         opti.subject_to(opti.bounded(-step, u - before, step))
         opti.subject_to(Ea[k] >= u[0] * (u[0] - before[0]) / dt)
@@ -173,10 +219,11 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
             opti.subject_to(Er[k] >= bound)
         centres = [(o.x_m, o.y_m) for o in obstacles[k]]
         cnr = model._expected_cnr_dB(z[0], z[1], centres, [(r, 1.0) for r in blocking])
-        if sc.channel.power_policy == "clip":
-            opti.subject_to(u[2] <= model._rate_max_power_Gbps(cnr))
+        if clip:
+            opti.subject_to(rate <= u[2])
+            opti.subject_to(rate <= model._rate_max_power_Gbps(cnr))
         objective += (m * Ea[k] + inertia * Eb[k] + rolling * Er[k]) * dt
-        objective += model._tx_power_W(u[2], cnr) * dt
+        objective += model._tx_power_W(rate, cnr) * dt
         objective += REGULARISATION * ca.sumsqr(u[:2] - before[:2])
     for k in range(1, K + 1):
         z = Z[:, k]
@@ -190,10 +237,12 @@ def solve(scenario: Scenario, steps: int, final_buffer_Mb: float) -> OfflinePlan
     # goal tolerance, and an earlier end would deliver less than the target says.
     for k in range(1, K):
         opti.subject_to((Z[0, k] - gx) ** 2 + (Z[1, k] - gy) ** 2 >= (rb.goal_tolerance_m + ARRIVAL_MARGIN_M) ** 2)
-    opti.subject_to((Z[0, K] - gx) ** 2 + (Z[1, K] - gy) ** 2 <= (0.5 * rb.goal_tolerance_m) ** 2)
+    opti.subject_to((Z[0, K] - gx) ** 2 + (Z[1, K] - gy) ** 2 <= (rb.goal_tolerance_m - ARRIVAL_MARGIN_M) ** 2)
     shortfall = opti.variable()
     opti.subject_to(shortfall >= 0)
-    opti.subject_to(Z[3, K] <= min(final_buffer_Mb, cap_Mb) + shortfall)
+    # Delivered = L_0 + psi K dt - L_K - sum o_k >= the proposed run's delivery.
+    lost = ca.sum2(overflow) if overflow is not None else 0.0
+    opti.subject_to(Z[3, K] + lost <= min(final_buffer_Mb, cap_Mb) + lost_Mb + shortfall)
     opti.set_initial(shortfall, max(float(guess_z[-1, 3]) - min(final_buffer_Mb, cap_Mb), 0.0))
     opti.minimize(objective + DELIVERY_PENALTY * shortfall)
 
@@ -243,7 +292,7 @@ class OfflineOptimumPlanner:
             planner=dataclasses.replace(pl, method="proposed", horizon=2)))
         # Solved before the run, like best_fixed_rate's search: seconds of planning that no
         # step's deadline (orchestrator.step_timeout_s) should have to wait for.
-        self.plan = solve(scenario, self.steps, pl.offline_final_buffer_Mb)
+        self.plan = solve(scenario, self.steps, pl.offline_final_buffer_Mb, pl.offline_lost_Mb)
         self._reported_solve = False
 
     def make_step(self, obs: Observation) -> PlannerOutput:
