@@ -1065,8 +1065,14 @@ def draw_retreat(axes, runs: Sequence[dict]) -> dict:
     ax.plot(t, bearing, color="black", linewidth=1.2, label="robot")
     reverse = np.where(v < 0.0, bearing, np.nan)
     ax.plot(t, reverse, color="#d62728", linewidth=3.5, label="robot reversing")
-    slow = np.where((v >= 0.0) & (np.abs(v) < metrics.SLOW_SPEED_MPS), bearing, np.nan)
-    ax.plot(t, slow, color="#ff7f0e", linewidth=3.5, label="robot below 0.1 m/s")
+    series = run["series"]
+    mid_course = np.ones(len(t), dtype=bool)
+    for end in ("start", "goal"):
+        if end in series:   # mid-course only, as the summary's slow_away_s counts it
+            mid_course &= np.hypot(np.array(series["x_m"]) - series[end][0],
+                                   np.array(series["y_m"]) - series[end][1]) > metrics.NEAR_ENDPOINT_M
+    slow = np.where((v >= 0.0) & (np.abs(v) < metrics.SLOW_SPEED_MPS) & mid_course, bearing, np.nan)
+    ax.plot(t, slow, color="#ff7f0e", linewidth=3.5, label="robot below 0.1 m/s mid-course")
     nlos = ~np.array(run["series"]["los"])
     ax.scatter(t[nlos], bearing[nlos], marker="x", color="#d62728", s=18, zorder=5, label="NLOS step")
     # The bearings the robot passes through, and a margin: where the shadows matter.

@@ -172,6 +172,8 @@ def _series(scenario: Scenario, messages) -> dict:
         "people_y_m": [[o["y_m"] for o in s["obstacles"]] for s in st],
         "people_r_m": [o.radius_m for o in scenario.obstacles],
         "base_station": list(scenario.base_station.position),
+        "start": list(scenario.robot.start[:2]),
+        "goal": list(scenario.robot.goal),
         "blocking_margin_m": scenario.planner.blocking_margin_m,
     }
 

@@ -117,6 +117,7 @@ def test_table_json_and_figure(scenario1_seed1, tmp_path):
     drawn = plots.draw_retreat(axes, runs)
     assert sum(len(v) for v in drawn.values()) == len(scenario1_seed1.onsets)
     # The bands: a person is drawn only while nearer the base station than the robot.
+    assert runs[0]["series"]["goal"] == [9.5, 5.0]   # the slow segments are drawn mid-course only
     t, bearing, bands = plots.shadow_bands(runs[0]["series"])
     assert len(bands) == 3 and len(t) == len(bearing)
     assert all(np.all(np.abs(centre - bearing) <= 180.0) for centre, _, _ in bands)
