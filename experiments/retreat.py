@@ -98,20 +98,17 @@ def _search(planner, obs, kind: str) -> Onset:
     floor = 0.0 if kind == "reverse" else SLOW_SPEED_MPS
     chosen = planner.last_solution.copy()
     chosen_J, chosen_tracking, chosen_power = planner.objective(obs, chosen)
-    best = (math.nan, math.nan, math.nan, math.nan, "none")
-    solved = 0
-    for name, start in planner.forward_starts(obs, chosen, v_floor_mps=floor):
-        w, success, _status = planner.resolve(obs, start, v_min_mps=floor)
-        if not success:
-            continue
-        solved += 1
-        J, tracking, power = planner.objective(obs, w)
-        if not best[0] <= J:      # nan-safe: the first success replaces nan
-            best = (J, tracking, power, _collision_slack(planner, w), name)
+    best = planner.best_moving_plan(obs, chosen, floor)
+    if best is None:
+        J = tracking = power = slack = math.nan
+    else:
+        J, tracking, power = planner.objective(obs, best.w)
+        slack = _collision_slack(planner, best.w)
     return Onset(kind=kind, step=obs.step, x_m=obs.pose.x_m, y_m=obs.pose.y_m, chosen_J=chosen_J,
                  chosen_tracking_J=chosen_tracking, chosen_power_J=chosen_power,
-                 forward_J=best[0], forward_tracking_J=best[1], forward_power_J=best[2],
-                 forward_collision_slack_m2=best[3], forward_start=best[4], forward_solved=solved)
+                 forward_J=J, forward_tracking_J=tracking, forward_power_J=power,
+                 forward_collision_slack_m2=slack, forward_start=best.start if best else "none",
+                 forward_solved=best.solved if best else 0)
 
 
 def _collision_slack(planner, w: np.ndarray) -> float:

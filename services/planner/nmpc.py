@@ -123,6 +123,7 @@ benchmarks/NOTES.md "Real-time iteration (sqp_rti)")
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -188,6 +189,18 @@ class PlannerOutput:
     iterations: int
     status: str                                 # solver's return status
     success: bool
+
+
+@dataclass(frozen=True)
+class MovingPlan:
+    """NmpcPlanner.best_moving_plan: the cheapest plan that keeps moving, from which start,
+    and how many of the starts' solves succeeded."""
+    J: float
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    start: str
+    solved: int
 
 
 @dataclass(frozen=True)
@@ -454,23 +467,28 @@ class NmpcPlanner:
                 return SLOW_FLOOR_MPS
         return None
 
-    def _forward_alternative(self, obs: Observation, w: np.ndarray, floor_mps: float):
-        """planner.reverse_check: the best plan of forward_starts with speeds of at least
-        ``floor_mps``, if its objective is below that of ``w``: (w, lam_x, lam_g, start
-        name), else None."""
-        chosen_J = self.objective(obs, w)[0]
-        best = None
+    def best_moving_plan(self, obs: Observation, w: np.ndarray,
+                         floor_mps: float) -> "MovingPlan | None":
+        """The cheapest plan, by the objective J, of cold solves from forward_starts with
+        every speed at least ``floor_mps`` (None if no solve succeeded)."""
+        best, solved = None, 0
         for name, start in self.forward_starts(obs, w, v_floor_mps=floor_mps):
-            result = self._resolve(obs, start, floor_mps)
-            if not result[3]:
+            w_f, lam_x, lam_g, success, _status = self._resolve(obs, start, floor_mps)
+            if not success:
                 continue
-            J = self.objective(obs, result[0])[0]
-            if J < chosen_J and (best is None or J < best[0]):
-                best = (J, result, name)
-        if best is None:
+            solved += 1
+            J = self.objective(obs, w_f)[0]
+            if best is None or J < best.J:
+                best = MovingPlan(J, w_f, lam_x, lam_g, name, 0)
+        return dataclasses.replace(best, solved=solved) if best is not None else None
+
+    def _forward_alternative(self, obs: Observation, w: np.ndarray, floor_mps: float):
+        """planner.reverse_check: best_moving_plan if its objective is below that of
+        ``w``: (w, lam_x, lam_g, start name), else None."""
+        best = self.best_moving_plan(obs, w, floor_mps)
+        if best is None or not best.J < self.objective(obs, w)[0]:
             return None
-        w_f, lam_x, lam_g = best[1][:3]
-        return w_f, lam_x, lam_g, best[2]
+        return best.w, best.lam_x, best.lam_g, best.start
 
     def start_from_inputs(self, obs: Observation, inputs: np.ndarray) -> np.ndarray:
         """A decision vector from inputs u_0..u_{N-1} (N x nu, R in Gbps if free), the
