@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -208,7 +208,6 @@ def analyse(paths: Sequence[str], seeds: Sequence[int], overrides: Sequence[tupl
     results: list[dict | None] = [None] * len(work)
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_analyse_job, job): i for i, job in enumerate(work)}
-        from concurrent.futures import as_completed
         for future in as_completed(futures):
             results[futures[future]] = future.result()
             if on_done:
