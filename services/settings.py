@@ -324,8 +324,9 @@ class PlannerSettings:
                                              "much buffered (set with offline_arrival_s = 0 to the "
                                              "proposed run's final buffer: it delivers as much)",
                                         lo=0.0, hi=1e12)
-    offline_lost_Mb: float = _f(0.0, "offline_optimum: the plan may lose at most this much to "
-                                     "overflow, and then delivers correspondingly less from its "
+    offline_lost_Mb: float = _f(0.0, "offline_optimum: the plan may lose this much to overflow "
+                                     "(more only at a price of 1e4 J per Mb, which its status "
+                                     "reports), and then delivers correspondingly less from its "
                                      "buffer (set with offline_arrival_s = 0 to the proposed "
                                      "run's lost data: under power_policy 'clip' a long shadow "
                                      "can leave no way to avoid overflow)", lo=0.0, hi=1e12)

@@ -154,3 +154,24 @@ def test_the_targets_include_the_proposed_runs_lost_data():
     summary = {"reached_goal": True, "duration_s": 7.3, "final_buffer_Mb": 120.0, "lost_Mb": 42.0}
     pl = with_targets_of(sc, summary).planner
     assert (pl.offline_arrival_s, pl.offline_final_buffer_Mb, pl.offline_lost_Mb) == (7.3, 120.0, 42.0)
+
+
+def test_under_clip_the_bound_may_lose_more_than_its_target_at_a_price_it_reports():
+    """A full buffer in a shadow at the start under 'clip': no plan loses as little as the
+    1 Mb target. Held to it exactly, the problem is infeasible; the priced excess keeps it
+    solvable, its status says how much more it plans to lose, and it loses no more than it
+    must (the price is far above any energy)."""
+    from services.planner import offline
+    shadowed = dict(SHORT, obstacles=[{"position": [0.25, 2.5], "velocity": [0.0, 0.0],
+                                       "noise_std_m": 0.0}])
+    sc = scenario(**shadowed, seed=1, channel={"power_policy": "clip"},
+                  buffer={"initial_Mb": 690.0, "max_Mb": 700.0, "psi_Mbps": 1000.0},
+                  planner={"method": "proposed", "horizon": 20})
+    proposed = run_inprocess(sc).summary
+    assert proposed["reached_goal"] and proposed["lost_Mb"] > 1.0   # it must overflow
+    K = proposed["steps"]
+    plan = offline.solve(sc, K, proposed["final_buffer_Mb"], lost_Mb=1.0)
+    assert plan.success, plan.status
+    assert "_Mb_more" in plan.status, plan.status
+    more = float(plan.status.split("lost_")[1].split("_Mb_more")[0])
+    assert 0.0 < more < proposed["lost_Mb"] + 100.0

@@ -19,8 +19,10 @@ Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
           (the world's min), and S_k replaces R_k in the buffer and in P_T
           0 <= L_k <= L_max - m_L,   L_K + sum_k o_k <= L_K^target + O^target + s,
           s >= 0, cost DELIVERY_PENALTY s (delivered at least as much)
-          o_k >= 0, sum_k o_k <= O^target  (overflow, subtracted from L_{k+1}; only when the
-                                            proposed run lost O^target > 0)
+          o_k >= 0, sum_k o_k <= O^target + e, e >= 0, cost DELIVERY_PENALTY e
+                    (overflow, subtracted from L_{k+1}; only when the proposed run lost
+                    O^target > 0: the excess e keeps the problem feasible where the
+                    model's wider shadows leave no plan that loses no more)
           |p_k - c_o(k)|^2 >= (r_safe + m_c)^2,  p_k in the workspace   (k >= 1)
           |p_k - goal| >= goal_tolerance + m_a (k < K),  |p_K - goal| <= goal_tolerance - m_a
 
@@ -30,7 +32,8 @@ priced, not forbidden (with it forbidden, a proposed run that sent through a sha
 not be matched: measured, the problem failed in 10 of 20 random scenarios). Under 'clip'
 the radio cannot exceed P_max and the constraint holds. The slack s keeps the problem
 feasible when the delivery cannot be matched; it is priced far above any energy, so it is
-zero whenever the target can be met, and the run's status says when it was not.
+zero whenever the target can be met, and the run's status says when it was not; the
+same holds for the excess loss e (status 'lost_X_Mb_more').
 
 The epigraph variables make the motion energy, the paper's Pioneer model with its max()
 terms, exact at the optimum without smoothing it. E[gamma] is the NMPC's own prediction
@@ -187,7 +190,15 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     overflow = opti.variable(1, K) if lost_Mb > 0.0 else None
     if overflow is not None:
         opti.subject_to(overflow >= 0)
-        opti.subject_to(ca.sum2(overflow) <= lost_Mb)
+        # Held to sum o_k <= O^target exactly, the problem was infeasible under 'clip' in 4
+        # of 20 random scenarios (random-9, -16, -19, -20): the model's shadows are wider
+        # than the world's (blocking margin, blend) and it sees no fades, so it can need to
+        # lose more than the proposed run did. With the excess priced instead, all 20
+        # converge below the proposed runs; in the world, which is kinder than the model,
+        # two of them lost more than the proposed run (docs/results.md, "A random family").
+        excess_loss = opti.variable()
+        opti.subject_to(excess_loss >= 0)
+        opti.subject_to(ca.sum2(overflow) <= lost_Mb + excess_loss)
         opti.set_initial(overflow, 0.0)
     # Under 'clip' the radio sends S_k = min(R_k, R^P_max) of the commanded rate R_k (the
     # world's rule): S is a variable with S_k <= R_k and S_k <= R^P_max, and the buffer and
@@ -244,7 +255,8 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     lost = ca.sum2(overflow) if overflow is not None else 0.0
     opti.subject_to(Z[3, K] + lost <= min(final_buffer_Mb, cap_Mb) + lost_Mb + shortfall)
     opti.set_initial(shortfall, max(float(guess_z[-1, 3]) - min(final_buffer_Mb, cap_Mb), 0.0))
-    opti.minimize(objective + DELIVERY_PENALTY * shortfall)
+    opti.minimize(objective + DELIVERY_PENALTY * shortfall
+                  + (DELIVERY_PENALTY * excess_loss if overflow is not None else 0.0))
 
     gu = guess_u.T.copy()
     gu[2] /= 1000.0
@@ -273,6 +285,8 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     short_Mb = float(value(shortfall))
     if short_Mb > 1e-3:
         status = f"{status}:delivery_short_by_{short_Mb:.1f}_Mb"
+    if overflow is not None and float(value(excess_loss)) > 1e-3:
+        status = f"{status}:lost_{float(value(excess_loss)):.1f}_Mb_more"
     return OfflinePlan(states=states, inputs=inputs, expected_J=float(value(objective)),
                        success=success, status=status, solve_ms=solve_ms)
 
