@@ -23,8 +23,9 @@ anything starts: exit code 2 and one message naming the file, the key, the value
 is allowed.
 
 Defaults are the paper's values; [model.md](model.md) gives every equation and
-parameter with its paper reference. Units are in the key names. `scenarios/scenario1.toml` and
-`scenarios/scenario2.toml` write every model parameter out.
+parameter with its paper reference. Units are in the key names. `scenarios/scenario1.toml`,
+`scenarios/scenario2.toml` and `scenarios/scenario2_spread.toml` (Scenario 2's layout until
+2026-12-18, kept for the results measured on it) write every model parameter out.
 
 ## Interpretation decisions recorded here
 - CNR in the dB domain against the noise power in dBm (docs/model.md, "Interpretation decisions").

@@ -431,8 +431,10 @@ def test_sqp_steps_stop_at_the_step_tolerance_and_never_exceed_the_limit():
     assert all(o.success for o in early)
 
 
-def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
-    """The real-time mode in closed loop (Scenario 2, seed 1, in-process): it reaches the
+def test_real_time_mode_drives_scenario2_with_loose_single_qps():
+    """The real-time mode in closed loop (Scenario 2's earlier layout, the one its QP
+    settings were measured on: scenarios/scenario2_spread.toml; seed 1, in-process;
+    benchmarks/NOTES.md, "Real-time iteration"): it reaches the
     goal without collision, every warm step is one QP that HPIPM solved at the first
     attempt (no retry, no fallback to Ipopt), and the QPs are cheap: the loose exit from a
     large barrier (mu0 = 1e5, 1e-4) in the absolute formulation needs 6 HPIPM iterations
@@ -443,7 +445,10 @@ def test_real_time_mode_drives_scenario2_with_loose_single_qps(scenario2):
     from orchestrator.inprocess import run_inprocess
     from services import protocol as p
 
-    sc = replace(scenario2, planner=replace(scenario2.planner, solver="sqp_rti"))
+    from orchestrator.scenario import load_scenario
+
+    spread, _ = load_scenario(helpers.SCENARIOS / "scenario2_spread.toml")
+    sc = replace(spread, planner=replace(spread.planner, solver="sqp_rti"))
     run = run_inprocess(sc)
     assert run.summary["reached_goal"] and run.summary["collisions"] == 0
     stats = [m for topic, m in run.messages if topic == p.PLANNER_STATS]

@@ -157,12 +157,12 @@ def test_cli_writes_the_result_and_refuses_a_method_without_an_nmpc(tmp_path):
 ])
 def test_reverse_check_takes_a_cheaper_moving_plan_and_changes_nothing_before(
         seed, slow_check, steps, prefix, floor):
-    """Scenario 2: where `cosim retreat` found a plan of the communication baseline's own
+    """Scenario 2 as it was laid out until 2026-12-18 (scenarios/scenario2_spread.toml): where `cosim retreat` found a plan of the communication baseline's own
     problem that keeps moving and costs less than the one it chose (docs/results.md),
     planner.reverse_check = 'onset' (with slow_check for a slow onset) takes it."""
     runs = {}
     for mode in ("off", "onset"):
-        sc, _ = load_scenario(SCENARIOS / "scenario2.toml", [
+        sc, _ = load_scenario(SCENARIOS / "scenario2_spread.toml", [
             ("seed", seed), ("planner.method", "comm_baseline"), ("planner.reverse_check", mode),
             ("planner.slow_check", slow_check)])
         runs[mode] = run_inprocess(sc, max_steps=steps)

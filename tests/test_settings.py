@@ -82,7 +82,7 @@ def test_every_key_is_documented():
 def test_scenario_files_set_every_model_parameter():
     """Every docs/model.md parameter is written in the paper's scenario files (not only defaulted)."""
     import tomllib
-    for name in ("scenario1.toml", "scenario2.toml"):
+    for name in ("scenario1.toml", "scenario2.toml", "scenario2_spread.toml"):
         data = tomllib.loads((SCENARIOS / name).read_text())
         for section in ("robot", "buffer", "base_station", "planner", "safety", "channel"):
             assert section in data, (name, section)
