@@ -236,6 +236,21 @@ def test_rate_limits_hold_from_an_extreme_previous_input(mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
+def test_inside_a_shadow_the_deadband_stops_sending_even_a_residue_above_the_ramp(mode):
+    """Ramping down into a shadow, R_prev lands a solver residue above a multiple of the
+    100 Mbps step (here 100.0005 Mbps): the rate limit alone would floor the next rate at
+    0.0005 Mbps, which the world counts as sending in NLOS. The deadband sends exactly 0."""
+    sc = make_scenario("proposed", horizon=20, solver=mode)
+    planner = NmpcPlanner(sc)
+    x = 5.6   # inside the static person's shadow on y = 5
+    assert blocked(sc, x, 5.0)
+    obs = observation(sc, x, 5.0, 0.0, v=0.8, rate_Mbps=100.0005, buffer_Mb=50.0)
+    out = planner.make_step(obs)
+    assert out.success, out.status
+    assert out.plan_rate_Mbps[0] < sc.planner.rate_deadband_Mbps
+    assert out.command.rate_Mbps == 0.0
+
+@pytest.mark.parametrize("mode", MODES)
 def test_plan_stays_in_the_workspace_when_heading_out_of_it(mode):
     """A narrow corridor y in [4.5, 5.5]: heading up-right at 1 m/s, the plan must turn."""
     sc = make_scenario("proposed", horizon=30, obstacles=(), workspace=[0.0, 10.0, 4.5, 5.5],

@@ -64,7 +64,8 @@ Interpretation decisions (besides those of docs/model.md)
 - m_c = planner.collision_margin_m: the safety filter's HOCBF uses r_safe + its own
   margin; a plan touching r_safe would be corrected at every step.
 - A planned rate below planner.rate_deadband_Mbps is sent as 0: the interior point
-  returns ~1e-5 Mbps for "send nothing", which the world would count as sending.
+  returns ~1e-5 Mbps for "send nothing", which the world would count as sending. The
+  zero wins over the rate limit: |dR| may exceed dR_max dt by less than the deadband.
 - The workspace bound is widened only when the measured position is already outside
   it (then the hard bound would make the problem infeasible by itself).
 - Obstacle slots: one per scenario obstacle; observed obstacles beyond that number are
@@ -963,8 +964,14 @@ class NmpcPlanner:
         u = np.array([u0[0], u0[1], u0[2] if self.rate_is_free else self.psi_Gbps])
         lo = np.maximum(self.input_lo, u_prev - self.input_step)
         hi = np.minimum(self.input_hi, u_prev + self.input_step)
-        if self.rate_is_free and u[2] * 1000.0 < self.scenario.planner.rate_deadband_Mbps:
+        deadband_Gbps = self.scenario.planner.rate_deadband_Mbps / 1000.0
+        if self.rate_is_free and u[2] < deadband_Gbps:
             u[2] = 0.0
+            # Stopping is always allowed: ramping down, the rate limit's floor R_prev - dR
+            # lies a solver residue above 0 (R_prev = 100.001 Mbps gives 0.001 Mbps), and
+            # clipping to it would send what the deadband is there to zero.
+            if lo[2] < deadband_Gbps:
+                lo[2] = 0.0
         # An empty interval (previous input out of bounds) resolves to the bounds.
         u = np.clip(np.clip(u, lo, np.maximum(lo, hi)), self.input_lo, self.input_hi)
         rate_Mbps = float(u[2] * 1000.0) if self.rate_is_free else self.scenario.buffer.psi_Mbps
