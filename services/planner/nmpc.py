@@ -958,13 +958,17 @@ class NmpcPlanner:
         u_prev = self._previous_input(obs)
         return np.array([0.0, 0.0, u_prev[2]])[:self.nu]
 
-    def _clipped_command(self, u0: np.ndarray, obs: Observation) -> Command:
-        """u_0 within the bounds and within one rate-limit step of the last command."""
+    def _clipped_command(self, u0: np.ndarray, obs: Observation,
+                         deadband_Mbps: float | None = None) -> Command:
+        """u_0 within the bounds and within one rate-limit step of the last command; a rate
+        below ``deadband_Mbps`` (default planner.rate_deadband_Mbps) is sent as 0."""
         u_prev = self._previous_input(obs)
         u = np.array([u0[0], u0[1], u0[2] if self.rate_is_free else self.psi_Gbps])
         lo = np.maximum(self.input_lo, u_prev - self.input_step)
         hi = np.minimum(self.input_hi, u_prev + self.input_step)
-        deadband_Gbps = self.scenario.planner.rate_deadband_Mbps / 1000.0
+        if deadband_Mbps is None:
+            deadband_Mbps = self.scenario.planner.rate_deadband_Mbps
+        deadband_Gbps = deadband_Mbps / 1000.0
         if self.rate_is_free and u[2] < deadband_Gbps:
             u[2] = 0.0
             # Stopping is always allowed: ramping down, the rate limit's floor R_prev - dR

@@ -84,6 +84,12 @@ EXTRA_CLEARANCE_M = 0.05
 #: outside and half the tolerance inside, the bound had to arrive at 1.05 m/s, which cost
 #: it kinetic energy and made the problem infeasible in two random scenarios.
 ARRIVAL_MARGIN_M = 0.01
+#: Planned rates below this are sent as 0. Not the NMPC's 1 Mbps (planner.rate_deadband_Mbps,
+#: sized for its 1e-4-tolerance residues): this plan is solved to 1e-8 (residues ~1e-5
+#: Mbps) and followed open loop, so its small rates are real delivery. Zeroed at 1 Mbps they
+#: left the bound up to 1.2 Mb short of the proposed run's delivery (Scenario 1, seeds 4,
+#: 19, 20; 2026-12-21).
+PLAN_RATE_DEADBAND_MBPS = 1e-3
 #: Slope of the LOS blend in this problem (the NMPC's planner.los_sharpness_per_m is 20):
 #: solved once, offline, it can afford a blend closer to the world's hard LOS/NLOS.
 LOS_SHARPNESS_PER_M = 60.0
@@ -353,4 +359,5 @@ class OfflineOptimumPlanner:
         eth = math.atan2(math.sin(thr - p.theta_rad), math.cos(thr - p.theta_rad))
         v = vr * math.cos(eth) + TRACK_GAIN_X * ex
         w = wr + vr * (TRACK_GAIN_Y * ey + TRACK_GAIN_THETA * math.sin(eth))
-        return self._model._clipped_command(np.array([v, w, rate / 1000.0]), obs)
+        return self._model._clipped_command(np.array([v, w, rate / 1000.0]), obs,
+                                            deadband_Mbps=PLAN_RATE_DEADBAND_MBPS)
