@@ -39,12 +39,14 @@ def scenario1():
     return _runs([("scenario1", m, s, ()) for m in methods for s in SEEDS])
 
 
-def _by(runs, method):
-    return [(job[2], b, s) for job, (b, s) in sorted(runs.items()) if job[1] == method]
+def _at(runs, method, extra=()):
+    """(seed, behaviour, summary) of one method's runs (with ``extra`` settings), by seed."""
+    return [(job[2], b, s) for job, (b, s) in sorted(runs.items())
+            if job[1] == method and job[3] == extra]
 
 
 def test_s1_the_motion_baseline_sends_above_1_W_in_three_nlos_regions(scenario1):
-    for seed, b, s in _by(scenario1, "motion_baseline"):
+    for seed, b, s in _at(scenario1, "motion_baseline"):
         assert s["reached_goal"], seed
         assert len(b.regions) >= 3, (seed, b.regions)
         assert all(r.tx_steps == r.steps and r.max_tx_power_W > 1.0 for r in b.regions), \
@@ -53,22 +55,26 @@ def test_s1_the_motion_baseline_sends_above_1_W_in_three_nlos_regions(scenario1)
 
 def test_s1_the_proposed_method_drains_ahead_and_barely_sends_in_nlos(scenario1):
     regions = []
-    for seed, b, s in _by(scenario1, "proposed"):
+    for seed, b, s in _at(scenario1, "proposed"):
         assert s["reached_goal"] and s["lost_Mb"] == 0.0, seed
         assert len(b.regions) >= 3, (seed, b.regions)
         for r in b.regions:
             # Ahead of each region the buffer leaves room to cross it without sending.
             assert r.buffer_at_entry_Mb + 500.0 * r.steps * 0.1 <= 700.0, (seed, r)
         regions += b.regions
-    # The paper: no transmission in NLOS. Measured: at most one step in 58 of 60 regions,
-    # two steps in the other two (a shadow displaced by the people's random walk).
+    # The paper: no transmission in NLOS. Measured (2026-12-21): none in 52 of 60 regions, one
+    # step in 7, two in one (seed 1: its first and last step). Each is a region's first or
+    # last step, where the planner's smooth shadow edge (planner.los_sharpness_per_m) sees
+    # a partial shadow and a small rate as cheap: under 0.7 W, where the motion baseline
+    # sends above 1 W on every NLOS step.
     assert max(r.tx_steps for r in regions) <= 2
-    assert sum(r.tx_steps <= 1 for r in regions) >= 0.95 * len(regions)
+    assert sum(r.tx_steps > 1 for r in regions) <= 1
+    assert max(r.max_tx_power_W for r in regions) < 1.0
 
 
 def test_s1_the_communication_baseline_detours_around_the_shadows(scenario1):
-    motion = {seed: b for seed, b, _ in _by(scenario1, "motion_baseline")}
-    for seed, b, s in _by(scenario1, "comm_baseline"):
+    motion = {seed: b for seed, b, _ in _at(scenario1, "motion_baseline")}
+    for seed, b, s in _at(scenario1, "comm_baseline"):
         assert s["reached_goal"], seed
         # It never sends in NLOS (the paper: it avoids the second and third regions; here it
         # avoids the first as well), by leaving the path sideways.
@@ -82,7 +88,7 @@ def test_s1_the_communication_baseline_detours_around_the_shadows(scenario1):
 
 def test_s1_proposed_and_motion_baseline_neither_reverse_nor_hover(scenario1):
     for method in ("proposed", "motion_baseline"):
-        for seed, _b, s in _by(scenario1, method):
+        for seed, _b, s in _at(scenario1, method):
             assert s["reverse_m"] <= 0.3 and s["slow_away_s"] <= 3.0, (method, seed, s["reverse_m"],
                                                                        s["slow_away_s"])
 
@@ -94,11 +100,6 @@ def scenario2():
             for s in SEEDS]
     jobs += [("scenario2", "proposed", s, psi(v)) for v in (100.0, 1000.0) for s in SEEDS]
     return _runs(jobs)
-
-
-def _at(runs, method, extra=()):
-    return [(job[2], b, s) for job, (b, s) in sorted(runs.items())
-            if job[1] == method and job[3] == extra]
 
 
 def test_s2_the_motion_baseline_passes_several_nlos_regions_above_1_W(scenario2):
