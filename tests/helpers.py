@@ -50,7 +50,7 @@ def rss_mb(pid: int | str = "self") -> float:
     return float("nan")
 
 
-def endless_scenario(folder: Path, steps: int):
+def endless_scenario(folder: Path, steps: int, horizon: int = 15):
     """The short test layout with the goal moved 110 m away and the robot limited to
     0.01 m/s: a run of exactly ``steps`` steps (up to ~109,000, before it could reach the
     goal), for memory over run length."""
@@ -59,4 +59,5 @@ def endless_scenario(folder: Path, steps: int):
     path = folder / "long.toml"
     path.write_text(SHORT_TOML.format(seed=1, method="proposed", duration=steps * 0.1))
     return load_scenario(path, [("robot.v_max_mps", 0.01), ("robot.v_min_mps", -0.01),
-                                ("workspace", [0.0, 120.0, 0.0, 10.0]), ("robot.goal", [110.0, 5.0])])[0]
+                                ("workspace", [0.0, 120.0, 0.0, 10.0]), ("robot.goal", [110.0, 5.0]),
+                                ("planner.horizon", horizon)])[0]

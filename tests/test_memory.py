@@ -12,7 +12,9 @@ from tests.helpers import endless_scenario, rss_mb
 
 
 def test_every_process_has_flat_memory_from_step_1000_to_6000(tmp_path, no_leftover_processes):
-    scenario = endless_scenario(tmp_path, 6000)
+    # A short horizon: every process runs the same code per step whatever its length, and
+    # the planner's share of the 6,000 steps shrinks (the suite's 15 minutes on 2 cores).
+    scenario = endless_scenario(tmp_path, 6000, horizon=5)
     run = None
     rss: dict[int, dict[str, float]] = {}
 
