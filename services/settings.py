@@ -244,7 +244,7 @@ class PlannerSettings:
                                  "0.1 m/s mid-course (after |v| >= 0.1 m/s, farther than 0.5 m "
                                  "from start and goal), solve again with v >= 0.1 m/s and take "
                                  "that plan if its objective is lower")
-    los_sharpness_per_m: float = _f(40.0, "slope of the smooth LOS indicator (sigmoid of the "
+    los_sharpness_per_m: float = _f(20.0, "slope of the smooth LOS indicator (sigmoid of the "
                                           "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
     blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "
                                         "prediction", lo=0.0, hi=2.0)

@@ -93,10 +93,9 @@ def test_every_reverse_onset_is_searched_and_reversing_was_the_cheaper_plan(scen
         assert o.kind == "reverse" or retreat.REVERSE_BELOW_MPS <= v[o.step] < 0.1
     for o in reverse:
         assert o.forward_solved >= 1
-        # Reversing was the cheaper plan of the method's own problem. Measured (2026-12-21,
-        # docs/results.md): the forward plans cost 1.004x and 1.41x the chosen J at seed 1's
-        # two onsets, more of it for sending at R = psi than the chosen plan.
-        assert o.ratio > 1.0, o
+        # Measured (docs/results.md): forbidding reverse costs the method ~20x its own J
+        # here, nearly all of it for sending at R = psi through the shadow ahead.
+        assert o.ratio > 2.0, o
         assert o.forward_power_J > o.chosen_power_J
 
 

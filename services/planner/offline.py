@@ -90,7 +90,7 @@ ARRIVAL_MARGIN_M = 0.01
 #: left the bound up to 1.2 Mb short of the proposed run's delivery (Scenario 1, seeds 4,
 #: 19, 20; 2026-12-21).
 PLAN_RATE_DEADBAND_MBPS = 1e-3
-#: Slope of the LOS blend in this problem (the NMPC's planner.los_sharpness_per_m is 40):
+#: Slope of the LOS blend in this problem (the NMPC's planner.los_sharpness_per_m is 20):
 #: solved once, offline, it can afford a blend closer to the world's hard LOS/NLOS.
 LOS_SHARPNESS_PER_M = 60.0
 
