@@ -248,6 +248,10 @@ class PlannerSettings:
                                           "obstacle-to-segment distance)", lo=0.1, hi=1000.0)
     blocking_margin_m: float = _f(0.05, "margin added to the blocking radius in the "
                                         "prediction", lo=0.0, hi=2.0)
+    blocked_now_is_nlos: bool = _f(True, "at stage 0 (the robot where it is, the people where "
+                                         "they are observed) a link blocked by the exact "
+                                         "geometry is NLOS in the plan, whatever the smooth "
+                                         "indicator says; a lit one keeps the smooth value")
     slack_weight: float = _f(1e4, "penalty per Mb on the slack of the soft buffer constraints "
                                   "0 <= L <= L_max (the collision and power slacks have their "
                                   "own weights)", lo=0.0, hi=1e12)

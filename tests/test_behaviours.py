@@ -62,13 +62,11 @@ def test_s1_the_proposed_method_drains_ahead_and_barely_sends_in_nlos(scenario1)
             # Ahead of each region the buffer leaves room to cross it without sending.
             assert r.buffer_at_entry_Mb + 500.0 * r.steps * 0.1 <= 700.0, (seed, r)
         regions += b.regions
-    # The paper: no transmission in NLOS. Measured (2026-12-21): none in 52 of 60 regions, one
-    # step in 7, two in one (seed 1: its first and last step). Each is a region's first or
-    # last step, where the planner's smooth shadow edge (planner.los_sharpness_per_m) sees
-    # a partial shadow and a small rate as cheap: under 0.7 W, where the motion baseline
-    # sends above 1 W on every NLOS step.
-    assert max(r.tx_steps for r in regions) <= 2
-    assert sum(r.tx_steps > 1 for r in regions) <= 1
+    # The paper: no transmission in NLOS. Measured (2026-12-21, planner.blocked_now_is_nlos):
+    # none in 58 of 60 regions, one step in 2 (seeds 15 and 18, 0.075 and 0.123 W), where
+    # the motion baseline sends above 1 W on every NLOS step. Without it (the smooth edge
+    # alone) 52 / 7 / 1 regions had 0 / 1 / 2 steps (docs/results.md).
+    assert max(r.tx_steps for r in regions) <= 1
     assert max(r.max_tx_power_W for r in regions) < 1.0
 
 
@@ -121,7 +119,7 @@ def test_s2_the_proposed_method_meets_one_nlos_region_with_a_minor_detour(scenar
         assert s["reached_goal"] and s["lost_Mb"] == 0.0 and s["collisions"] == 0, seed
         assert len(b.regions) == 1, (seed, b.regions)
         # A minor detour (measured 0.07-0.21 m); it empties the buffer ahead of the region
-        # so that it need not send there (0 steps in 16 seeds, 1 in 4).
+        # so that it need not send there (0 steps in 18 seeds, 1 in 2).
         assert b.max_lateral_offset_m <= 0.5, (seed, b.max_lateral_offset_m)
         r = b.regions[0]
         assert r.tx_steps <= 1, (seed, r)
@@ -148,7 +146,7 @@ def test_s2_at_psi_100_the_proposed_method_avoids_no_region_and_never_overflows(
         crossed = [r for r in motion[seed].regions if r.steps >= 2]
         assert len(b.regions) >= len(crossed), (seed, b.regions, motion[seed].regions)
         # It does not pay to send there: at most one NLOS step sent in a run, below P_max
-        # (measured: none, but one step at 0.058 W in seed 6).
+        # (measured: none, but one step in seeds 12 and 18, at most 0.22 W).
         assert b.nlos_tx_steps <= 1, (seed, b.regions)
         assert all(r.max_tx_power_W <= 1.0 for r in b.regions), (seed, b.regions)
 

@@ -179,6 +179,43 @@ def test_prediction_model_sees_the_shadow(shadow_plans):
     assert los == pytest.approx(85 - 25 * math.log10(d))  # docs/model.md CNR decision
 
 
+@pytest.mark.parametrize("edge_offset_m", [-0.03, 0.03])
+def test_a_link_blocked_now_is_nlos_in_the_plan_and_a_lit_one_keeps_the_smooth_edge(edge_offset_m):
+    """Stage 0 (the robot where it is, the person where it is): just inside the disc the
+    planned power of u_0 is the NLOS power, where the smooth indicator alone would say
+    partly lit; just outside it both settings plan the same smooth, partly shadowed power."""
+    from services.channel.model import path_gain_dB, required_power_W
+    r_o = SHADOW_OBSTACLE["radius_m"]
+    cx, cy = SHADOW_OBSTACLE["position"]
+    xs = np.linspace(5.0, 5.6, 60001)
+    dist = np.abs(cx * 5.0 - cy * xs) / np.hypot(xs, 5.0)   # person to segment (0, 0)-(x, 5)
+    x = float(xs[np.argmin(np.abs(dist - (r_o + edge_offset_m)))])
+    rate_Mbps = 50.0
+
+    def planned_power_W(blocked_now_is_nlos):
+        sc = make_scenario(planner__blocked_now_is_nlos=blocked_now_is_nlos)
+        planner = NmpcPlanner(sc)
+        obs = observation(sc, x, 5.0, 0.0, v=0.8, rate_Mbps=rate_Mbps)
+        inputs = np.zeros((sc.planner.horizon, 3))
+        inputs[:, 0] = 0.8
+        inputs[0, 2] = rate_Mbps / 1000.0           # R_0 only: the power term is P_T,0 alone
+        _J, _quad, power = planner.objective(obs, planner.start_from_inputs(obs, inputs))
+        return sc, power / sc.planner.power_weight
+
+    sc, exact = planned_power_W(True)
+    _, smooth = planned_power_W(False)
+    ch, d = sc.channel, math.hypot(x, 5.0)
+    nlos_W = required_power_W(rate_Mbps, path_gain_dB(d, False, ch) - ch.noise_dBm, ch)
+    los_W = required_power_W(rate_Mbps, path_gain_dB(d, True, ch) - ch.noise_dBm, ch)
+    assert blocked(sc, x, 5.0) == (edge_offset_m < 0)
+    if edge_offset_m < 0:
+        assert exact == pytest.approx(nlos_W, rel=1e-9)
+        assert smooth < 0.2 * nlos_W            # the smooth edge alone: partly lit (0.13x)
+    else:
+        assert exact == smooth
+        assert 10 * los_W < exact < nlos_W      # a lit link near the edge keeps its blur
+
+
 def test_real_time_mode_predicts_shadows_with_its_extra_margin():
     """solver = 'sqp_rti' widens every blocking disc by rti_extra_blocking_margin_m: at a
     point whose line of sight passes the person between the two predicted edges, the

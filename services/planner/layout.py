@@ -11,7 +11,8 @@ Decision vector, stage by stage (the OCP form HPIPM's structure detection reads)
 
 so the rate limits are bounds on du_j and the input bounds are bounds on the copy of u_j
 in x_{j+1}. Parameters: p = [z_init, u_prev, reference (2 x N+1, column-major), goal,
-obstacle_0, ..., obstacle_{n-1}] with obstacle = [x, y, vx, vy, radius, active]. Rows:
+obstacle_0, ..., obstacle_{n-1}, b_0] with obstacle = [x, y, vx, vy, radius, active] and
+b_0 = 1 if the link from z_init is in LOS of the obstacles as observed, else 0. Rows:
 per stage one block [gap_j (n_x), con_j], with the n_x rows fixing x_0 after block 0.
 """
 
@@ -130,7 +131,7 @@ class ParameterLayout:
 
     @property
     def n_p(self) -> int:
-        return NZ + 3 + 2 * (self.N + 1) + 2 + len(OBSTACLE_FIELDS) * self.n_obs
+        return NZ + 3 + 2 * (self.N + 1) + 2 + len(OBSTACLE_FIELDS) * self.n_obs + 1
 
     def _offsets(self):
         ref = NZ + 3
@@ -159,10 +160,16 @@ class ParameterLayout:
         n = len(OBSTACLE_FIELDS)
         return p[first + n * o: first + n * (o + 1)]
 
-    def pack(self, z_init, previous_input, reference_rows, goal, obstacle_rows) -> np.ndarray:
+    def lit_now(self, p):
+        """b_0: 1 if the link from z_init is in LOS of the obstacles as observed, else 0."""
+        return p[self.n_p - 1]
+
+    def pack(self, z_init, previous_input, reference_rows, goal, obstacle_rows,
+             lit_now: float = 1.0) -> np.ndarray:
         """p from its parts (reference as N+1 rows of [x, y], obstacles as n_obs rows)."""
         return np.concatenate([z_init, previous_input, np.asarray(reference_rows).ravel(), goal,
-                               np.asarray(obstacle_rows, dtype=float).ravel()])
+                               np.asarray(obstacle_rows, dtype=float).ravel(),
+                               [lit_now]])
 
 
 @dataclass(frozen=True)

@@ -30,8 +30,11 @@ Channel prediction (Sec. IV-B, docs/model.md)
     V_j = prod_o (1 - sigma(k_los (r_o + m - dist(c_o,j, segment[p_BS, p_j]))))
     with sigma the logistic function, k_los = planner.los_sharpness_per_m, r_o the
     obstacle's radius and m = planner.blocking_margin_m (plus
-    planner.rti_extra_blocking_margin_m in solver 'sqp_rti', below). Obstacles are
-    predicted at constant velocity: c_o,j = c_o + v_o j dt.
+    planner.rti_extra_blocking_margin_m in solver 'sqp_rti', below). At stage 0 the
+    product is multiplied by b_0 = 1 if the segment [p_BS, p_0] misses every observed
+    disc (radius r_o, no margin: the link the channel computes now), else 0
+    (planner.blocked_now_is_nlos; off: b_0 = 1). Obstacles are predicted at constant
+    velocity: c_o,j = c_o + v_o j dt.
     P_T,j = (2^(R_j/B) - 1) ln(5 p_BER) / (-1.5 gamma_j)                     [W]
     R_max_P(gamma) = B log2(1 + (-1.5 gamma P_max) / ln(5 p_BER))
 
@@ -55,6 +58,15 @@ Interpretation decisions (besides those of docs/model.md)
   limit on u_0 - u_prev is a hard constraint.
 - The obstacle, buffer and workspace constraints apply from j = 1: z_0 is measured and
   cannot be changed. R_max_P applies from j = 0 (u_0 is sent from z_0).
+- A link blocked now is NLOS in the plan (b_0): u_0's rate is sent from the measured z_0
+  with the people where they are observed now, which is the link the channel service
+  computes for this step, and nothing at stage 0 is a decision, so no gradient is lost.
+  With the smooth V_0 alone the planner saw a shadow's first and last step as partly lit
+  (V_0 ~ 0.1-0.9 within ~0.1 m of the edge) and sent a small rate on them. A lit link
+  keeps the smooth V_0 (< 1 just outside a shadow): replacing it by 1 there too made the
+  last lit step look cheap, and the rate, which falls by at most 100 Mbps per step, was
+  still 100 Mbps at the first blocked step (6.6 W; docs/results.md, "The paper's
+  behaviours").
 - Soft constraints: one slack per stage and kind (shared by a stage's obstacles), L1
   penalties (exact: zero unless the constraint cannot be met) with separate weights:
   w_P = planner.power_slack_weight per Gbps, w_L = planner.slack_weight per Mb,
@@ -137,6 +149,7 @@ import casadi as ca
 import numpy as np
 
 from services import threads
+from services.channel.model import line_of_sight
 from services.planner import solvers
 from services.planner.layout import NZ, DecisionLayout, ParameterLayout, RowLayout
 from services.settings import Scenario
@@ -589,8 +602,9 @@ class NmpcPlanner:
         return float(self._cnr_fun(x_m, y_m, self._parameters(obs)))
 
     # ------------------------------------------------------------------ channel model
-    def _expected_cnr_dB(self, x, y, obstacle_centres, obstacle_params):
-        """E[gamma] in dB at (x, y): path loss blended LOS/NLOS by the smooth visibility."""
+    def _expected_cnr_dB(self, x, y, obstacle_centres, obstacle_params, lit=None):
+        """E[gamma] in dB at (x, y): path loss blended LOS/NLOS by the smooth visibility
+        of the obstacles, times ``lit`` (b_0) if given."""
         ch = self.scenario.channel
         bs_x, bs_y = self.scenario.base_station.position
         ex, ey = x - bs_x, y - bs_y
@@ -598,7 +612,7 @@ class NmpcPlanner:
         log10_d = 0.5 * ca.log10(d2)
         los_dB = ch.los_C_dB - 10.0 * ch.los_eta * log10_d - ch.noise_dBm
         nlos_dB = ch.nlos_C_dB - 10.0 * ch.nlos_eta * log10_d - ch.noise_dBm
-        visibility = 1.0
+        visibility = 1.0 if lit is None else lit
         sharpness = self.scenario.planner.los_sharpness_per_m
         for (cx, cy), (radius, active) in zip(obstacle_centres, obstacle_params):
             # Distance from the obstacle centre to the segment BS -> robot (not the line:
@@ -800,7 +814,9 @@ class NmpcPlanner:
 
             if self.has_comm:
                 centres, params = obstacles_at(j)
-                cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params)
+                blocked_now = j == 0 and pl.blocked_now_is_nlos
+                cnr_dB = self._expected_cnr_dB(pos[0], pos[1], centres, params,
+                                               par.lit_now(p) if blocked_now else None)
                 power_j = pl.power_weight * self._tx_power_W(rate, cnr_dB)
                 other_cost += power_j
                 power_cost += power_j
@@ -871,8 +887,12 @@ class NmpcPlanner:
                                       ob.radius_m + margin, 1.0])
             else:
                 obstacle_rows.append([obs.pose.x_m + 1e3, obs.pose.y_m, 0.0, 0.0, 0.0, 0.0])
+        # b_0 from every observed person, not only the n_obs nearest slots.
+        los_now = line_of_sight(obs.pose.x_m, obs.pose.y_m, self.scenario.base_station.position,
+                                obs.obstacles)
         return self.params.pack(self._initial_state(obs), self._previous_input(obs),
-                                self.reference_positions(obs), self._goal, obstacle_rows)
+                                self.reference_positions(obs), self._goal, obstacle_rows,
+                                1.0 if los_now else 0.0)
 
     def _pin_motion(self, lbx, ubx, obs: Observation, motion: tuple) -> None:
         v_prev, w_prev = obs.last_command.v_mps, obs.last_command.omega_radps
