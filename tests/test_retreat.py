@@ -159,12 +159,17 @@ def test_reverse_check_takes_a_cheaper_moving_plan_and_changes_nothing_before(
         seed, slow_check, steps, prefix, floor):
     """Scenario 2 as it was laid out until 2026-12-18 (scenarios/scenario2_spread.toml): where `cosim retreat` found a plan of the communication baseline's own
     problem that keeps moving and costs less than the one it chose (docs/results.md),
-    planner.reverse_check = 'onset' (with slow_check for a slow onset) takes it."""
+    planner.reverse_check = 'onset' (with slow_check for a slow onset) takes it.
+
+    The onsets were found with the planner before planner.blocked_now_is_nlos: with R = psi
+    that setting changes only a constant of the problem, but it moves the solves within
+    their tolerance, and over 140 steps seed 19's run drifts off this onset; so the case is
+    run as it was found."""
     runs = {}
     for mode in ("off", "onset"):
         sc, _ = load_scenario(SCENARIOS / "scenario2_spread.toml", [
             ("seed", seed), ("planner.method", "comm_baseline"), ("planner.reverse_check", mode),
-            ("planner.slow_check", slow_check)])
+            ("planner.slow_check", slow_check), ("planner.blocked_now_is_nlos", False)])
         runs[mode] = run_inprocess(sc, max_steps=steps)
     stats = {m: [msg for t, msg in r.messages if t == p.PLANNER_STATS] for m, r in runs.items()}
     commands = {m: [msg for t, msg in r.messages if t == p.PLANNER_COMMAND] for m, r in runs.items()}
