@@ -190,6 +190,14 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     keep_out = sc.safety.r_safe_m + pl.collision_margin_m + extra_clearance_m
     blocking = [o.radius_m + pl.blocking_margin_m for o in sc.obstacles]
     cap_Mb = max(sc.buffer.max_Mb - pl.buffer_margin_Mb, 0.0)
+    # E[gamma](x, y; the obstacles' centres) as one SX function, called at every stage: the
+    # same expression as writing it out on Opti's MX variables, built once instead of K
+    # times (after `expand` below the solver sees the same scalar operations).
+    sx_x, sx_y = ca.SX.sym("x"), ca.SX.sym("y")
+    sx_centres = ca.SX.sym("centres", 2, len(blocking))
+    cnr_of = ca.Function("offline_cnr_dB", [sx_x, sx_y, sx_centres], [model._expected_cnr_dB(
+        sx_x, sx_y, [(sx_centres[0, i], sx_centres[1, i]) for i in range(len(blocking))],
+        [(r, 1.0) for r in blocking])])
 
     # Overflow o_k >= 0 (Mb lost at step k), only when the proposed run lost data: then
     # sum o_k <= its loss, and the delivery row below counts what was lost as not sent.
@@ -234,8 +242,8 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
         opti.subject_to(Eb[k] >= 0)
         for bound in (u[0], -u[0], rb.half_axle_m * u[1], -rb.half_axle_m * u[1]):
             opti.subject_to(Er[k] >= bound)
-        centres = [(o.x_m, o.y_m) for o in obstacles[k]]
-        cnr = model._expected_cnr_dB(z[0], z[1], centres, [(r, 1.0) for r in blocking])
+        cnr = cnr_of(z[0], z[1], np.array([[o.x_m for o in obstacles[k]],
+                                           [o.y_m for o in obstacles[k]]]).reshape(2, -1))
         if clip:
             opti.subject_to(rate <= u[2])
             opti.subject_to(rate <= model._rate_max_power_Gbps(cnr))
@@ -273,8 +281,14 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     opti.set_initial(Ea, np.maximum(v * (v - v_before) / dt, 0.0) + 1e-3)
     opti.set_initial(Eb, np.maximum(w * (w - w_before) / dt, 0.0) + 1e-3)
     opti.set_initial(Er, np.maximum(np.abs(v), np.abs(rb.half_axle_m * w)) + 1e-3)
+    # expand: Opti builds the problem as an MX graph of ~10^4 scalar operations; expanded
+    # to SX before Ipopt sees it, every evaluation (the Hessian above all) runs on a flat
+    # scalar tape instead of the MX virtual machine: the same problem and optimum (S1,
+    # seed 1, clip: the same objective to 1e-6 J, states within 4e-9 m), 3.9x faster to
+    # solve (13.1 -> 3.4 s; benchmarks/NOTES.md "The offline bound's solve").
     options = {"ipopt.max_iter": 3000, "ipopt.tol": 1e-8, "ipopt.print_level": 0,
-               "ipopt.sb": "yes", "print_time": False, "ipopt.linear_solver": "mumps"}
+               "ipopt.sb": "yes", "print_time": False, "ipopt.linear_solver": "mumps",
+               "expand": True}
     options.update({k: v for k, v in pl.solver_options.items() if k.startswith("ipopt.")})
     opti.solver("ipopt", options)
     started = time.perf_counter()
