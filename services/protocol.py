@@ -26,7 +26,7 @@ import math
 import re
 import secrets
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import msgpack
 
@@ -258,78 +258,165 @@ SCHEMAS: dict[str, dict] = {
 HEADER = {"v": Int(0, 2**31), "step": Int(0, 10**9), "t_s": Num(0.0, 1e9)}
 
 
-def _check(spec, value, path: str) -> None:
+# Validation. Each schema is compiled once, at import, into nested closures (one per spec
+# node), so that checking a message runs no dispatch on the spec's kind and builds no path
+# string: a failure raises _Invalid, and each enclosing map or list adds its field name or
+# index on the way out, where the message's path is then written once. The same rules as
+# the spec classes say; measured on a step's twelve messages: benchmarks/NOTES.md
+# "Decoding and validating a step".
+
+class _Invalid(Exception):
+    """A value that breaks its spec: ``parts`` the path to it (field names and list
+    indices, innermost last once unwound), ``text`` what is wrong."""
+
+    def __init__(self, text: str):
+        super().__init__(text)
+        self.text = text
+        self.parts: list = []
+
+
+def _path(parts: list) -> str:
+    out = ""
+    for part in reversed(parts):   # innermost was added first
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
+    return out
+
+
+def _compile(spec) -> Callable[[Any], None]:
     if isinstance(spec, Num):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ProtocolError(f"{path}: expected a number, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise ProtocolError(f"{path}: {value} is not finite")
-        if not spec.lo <= value <= spec.hi:
-            raise ProtocolError(f"{path}: {value} outside [{spec.lo}, {spec.hi}]")
-    elif isinstance(spec, Int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ProtocolError(f"{path}: expected an integer, got {type(value).__name__}")
-        if not spec.lo <= value <= spec.hi:
-            raise ProtocolError(f"{path}: {value} outside [{spec.lo}, {spec.hi}]")
-    elif isinstance(spec, Bool):
-        if not isinstance(value, bool):
-            raise ProtocolError(f"{path}: expected a boolean, got {type(value).__name__}")
-    elif isinstance(spec, Str):
-        if not isinstance(value, str) or len(value) > spec.max_len:
-            raise ProtocolError(f"{path}: expected a string of at most {spec.max_len} characters")
-    elif isinstance(spec, Obj):
-        _check_fields(spec.fields, value, path)
-    elif isinstance(spec, List):
-        if not isinstance(value, (list, tuple)) or len(value) > spec.max_len:
-            raise ProtocolError(f"{path}: expected a list of at most {spec.max_len} items")
-        if _numbers_ok(spec.item, value):
-            return   # fast path for the long numeric lists of a plan
-        for i, item in enumerate(value):
-            _check(spec.item, item, f"{path}[{i}]")
-    elif isinstance(spec, Tuple):
-        if not isinstance(value, (list, tuple)) or len(value) != len(spec.items):
-            raise ProtocolError(f"{path}: expected a list of {len(spec.items)} items")
-        for i, (s, item) in enumerate(zip(spec.items, value)):
-            _check(s, item, f"{path}[{i}]")
-    else:  # pragma: no cover - a schema bug, not bad input
-        raise TypeError(f"unknown spec {spec!r}")
+        lo, hi, isfinite = spec.lo, spec.hi, math.isfinite
+
+        def check_num(value):
+            kind = type(value)
+            if kind is not float and kind is not int and (
+                    kind is bool or not isinstance(value, (int, float))):
+                raise _Invalid(f"expected a number, got {kind.__name__}")
+            if not isfinite(value):
+                raise _Invalid(f"{value} is not finite")
+            if not lo <= value <= hi:
+                raise _Invalid(f"{value} outside [{lo}, {hi}]")
+        return check_num
+    if isinstance(spec, Int):
+        lo, hi = spec.lo, spec.hi
+
+        def check_int(value):
+            if type(value) is not int and (isinstance(value, bool) or not isinstance(value, int)):
+                raise _Invalid(f"expected an integer, got {type(value).__name__}")
+            if not lo <= value <= hi:
+                raise _Invalid(f"{value} outside [{lo}, {hi}]")
+        return check_int
+    if isinstance(spec, Bool):
+        def check_bool(value):
+            if type(value) is not bool:
+                raise _Invalid(f"expected a boolean, got {type(value).__name__}")
+        return check_bool
+    if isinstance(spec, Str):
+        max_len = spec.max_len
+
+        def check_str(value):
+            if not isinstance(value, str) or len(value) > max_len:
+                raise _Invalid(f"expected a string of at most {max_len} characters")
+        return check_str
+    if isinstance(spec, Obj):
+        return _compile_fields(spec.fields)
+    if isinstance(spec, List):
+        item_spec, max_len, check_item = spec.item, spec.max_len, _compile(spec.item)
+
+        def check_list(value):
+            if not isinstance(value, (list, tuple)) or len(value) > max_len:
+                raise _Invalid(f"expected a list of at most {max_len} items")
+            if _numbers_ok(item_spec, value):
+                return   # fast path for the long numeric lists of a plan
+            for i, item in enumerate(value):
+                try:
+                    check_item(item)
+                except _Invalid as bad:
+                    bad.parts.append(i)
+                    raise
+        return check_list
+    if isinstance(spec, Tuple):
+        n, checks = len(spec.items), tuple(_compile(s) for s in spec.items)
+
+        def check_tuple(value):
+            if not isinstance(value, (list, tuple)) or len(value) != n:
+                raise _Invalid(f"expected a list of {n} items")
+            for i, (check, item) in enumerate(zip(checks, value)):
+                try:
+                    check(item)
+                except _Invalid as bad:
+                    bad.parts.append(i)
+                    raise
+        return check_tuple
+    raise TypeError(f"unknown spec {spec!r}")  # pragma: no cover - a schema bug, not bad input
+
+
+def _compile_fields(fields: dict) -> Callable[[Any], None]:
+    names = frozenset(fields)
+    checks = tuple((name, _compile(spec)) for name, spec in fields.items())
+
+    def check_map(value):
+        if type(value) is not dict and not isinstance(value, dict):
+            raise _Invalid(f"expected a map, got {type(value).__name__}")
+        if value.keys() != names:
+            missing = [k for k in fields if k not in value]
+            if missing:
+                raise _Invalid(f"missing field(s) {', '.join(missing)}")
+            raise _Invalid(f"unknown field(s) {', '.join(str(k) for k in value if k not in fields)}")
+        for name, check in checks:
+            try:
+                check(value[name])
+            except _Invalid as bad:
+                bad.parts.append(name)
+                raise
+    return check_map
 
 
 def _numbers_ok(item_spec, values) -> bool:
     """True when every value is a finite in-range number (or [x, y] pair of them).
 
     Only a fast path: False sends the list through the general check, which then names the
-    offending item."""
+    offending item. Written with C-level passes (map, min, max) rather than a Python loop
+    per item: a plan's five lists of 40 numbers were ~80 % of decoding planner/command
+    (benchmarks/NOTES.md "Decoding and validating a step"). bool is not a number here, as
+    in check_num: type(True) is bool, not int."""
     if isinstance(item_spec, Num):
-        lo, hi = item_spec.lo, item_spec.hi
-        return all(type(v) in (float, int) and lo <= v <= hi for v in values) and \
-            all(math.isfinite(v) for v in values)
+        return _floats_ok(values, item_spec.lo, item_spec.hi)
     if isinstance(item_spec, Tuple) and all(isinstance(s, Num) for s in item_spec.items):
         n = len(item_spec.items)
-        specs = item_spec.items
-        return all(type(pair) in (list, tuple) and len(pair) == n
-                   and all(type(v) in (float, int) and s.lo <= v <= s.hi and math.isfinite(v)
-                           for v, s in zip(pair, specs)) for pair in values)
+        if not values:
+            return True
+        if not set(map(type, values)) <= _SEQUENCE_TYPES or set(map(len, values)) != {n}:
+            return False
+        return all(_floats_ok(column, s.lo, s.hi)
+                   for column, s in zip(zip(*values), item_spec.items))
     return False
 
 
-def _check_fields(fields: dict, value, path: str) -> None:
-    if not isinstance(value, dict):
-        raise ProtocolError(f"{path or 'message'}: expected a map, got {type(value).__name__}")
-    missing = [k for k in fields if k not in value]
-    if missing:
-        raise ProtocolError(f"{path or 'message'}: missing field(s) {', '.join(missing)}")
-    extra = [str(k) for k in value if k not in fields]
-    if extra:
-        raise ProtocolError(f"{path or 'message'}: unknown field(s) {', '.join(extra)}")
-    for name, spec in fields.items():
-        _check(spec, value[name], f"{path}.{name}" if path else name)
+_NUMBER_TYPES = frozenset((float, int))
+_SEQUENCE_TYPES = frozenset((list, tuple))
+
+
+def _floats_ok(values, lo: float, hi: float) -> bool:
+    if not values:
+        return True
+    # Types first: min/max of mixed types could raise, and of bools would pass.
+    return (set(map(type, values)) <= _NUMBER_TYPES and all(map(math.isfinite, values))
+            and lo <= min(values) and max(values) <= hi)
+
+
+#: The check of each topic's whole message (header and body), compiled once.
+_VALIDATORS: dict[str, Callable[[Any], None]] = {
+    topic: _compile_fields({**HEADER, **fields}) for topic, fields in SCHEMAS.items()}
 
 
 def validate(topic: str, message: dict) -> dict:
-    if topic not in SCHEMAS:
+    check = _VALIDATORS.get(topic)
+    if check is None:
         raise ProtocolError(f"unknown topic {topic!r}")
-    _check_fields({**HEADER, **SCHEMAS[topic]}, message, "")
+    try:
+        check(message)
+    except _Invalid as bad:
+        raise ProtocolError(f"{_path(bad.parts) or 'message'}: {bad.text}") from None
     if message["v"] != PROTOCOL_VERSION:
         raise ProtocolError(f"protocol version {message['v']}, expected {PROTOCOL_VERSION}")
     return message

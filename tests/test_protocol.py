@@ -1,6 +1,7 @@
 """The wire protocol: keys, schemas, validation; the component contracts agree with it."""
 
 import math
+import re
 import subprocess
 import sys
 
@@ -54,6 +55,40 @@ def test_bad_messages_are_rejected(mutate):
     mutate(msg)
     with pytest.raises(p.ProtocolError):
         p.decode(p.WORLD_STATE, msgpack.packb(msg))
+
+
+@pytest.mark.parametrize("mutate, said", [
+    (lambda m: m["obstacles"][0].pop("id"), "obstacles[0]: missing field(s) id"),
+    (lambda m: m["robot"].update(x_m=True), "robot.x_m: expected a number, got bool"),
+    (lambda m: m.update(extra=1), "message: unknown field(s) extra"),
+    (lambda m: m.update(buffer_Mb=-1.0), "buffer_Mb: -1.0 outside [0.0, 1000000000.0]"),
+    (lambda m: m["obstacles"].append(7), "obstacles[1]: expected a map, got int"),
+])
+def test_a_rejection_names_the_field(mutate, said):
+    msg = _state()
+    mutate(msg)
+    with pytest.raises(p.ProtocolError) as refused:
+        p.decode(p.WORLD_STATE, msgpack.packb(msg))
+    assert str(refused.value) == f"{p.WORLD_STATE}: {said}"
+
+
+def test_plan_lists_are_checked_item_by_item():
+    """The plan's numeric lists go through a fast path; it must refuse what the item check
+    refuses (a bool, a NaN, a value out of range, a pair of the wrong length) and name it,
+    and accept numpy's floats, as the item check does."""
+    import numpy as np
+    good = {"v_mps": 0.5, "omega_radps": 0.0, "rate_Mbps": 100.0,
+            "plan": [[0.0, 1.0], [np.float64(0.1), 1.0]], "plan_v_mps": [0.5, np.float64(0.4)],
+            "plan_omega_radps": [0.0, 0.0], "plan_rate_Mbps": [100.0, 90], "plan_buffer_Mb": [1.0],
+            "solver_ok": True}
+    assert p.make(p.PLANNER_COMMAND, 1, 0.1, good)["plan_rate_Mbps"] == [100.0, 90]
+    for field, bad, said in [("plan", [[0.0, 1.0], [2.0, True]], "plan[1][1]: expected a number, got bool"),
+                             ("plan", [[0.0, 1.0], [2.0]], "plan[1]: expected a list of 2 items"),
+                             ("plan_v_mps", [0.5, math.nan], "plan_v_mps[1]: nan is not finite"),
+                             ("plan_rate_Mbps", [1.0, -2.0], "plan_rate_Mbps[1]: -2.0 outside"),
+                             ("plan_v_mps", [0.5, "1"], "plan_v_mps[1]: expected a number, got str")]:
+        with pytest.raises(p.ProtocolError, match=re.escape(said)):
+            p.make(p.PLANNER_COMMAND, 1, 0.1, {**good, field: bad})
 
 
 @pytest.mark.parametrize("topic, field", [(p.PLANNER_STATS, "solve_ms"), (p.SAFETY_STATS, "qp_ms"),
