@@ -283,9 +283,10 @@ def _solve(scenario: Scenario, steps: int, final_buffer_Mb: float, lost_Mb: floa
     opti.set_initial(Er, np.maximum(np.abs(v), np.abs(rb.half_axle_m * w)) + 1e-3)
     # expand: Opti builds the problem as an MX graph of ~10^4 scalar operations; expanded
     # to SX before Ipopt sees it, every evaluation (the Hessian above all) runs on a flat
-    # scalar tape instead of the MX virtual machine: the same problem and optimum (S1,
-    # seed 1, clip: the same objective to 1e-6 J, states within 4e-9 m), 3.9x faster to
-    # solve (13.1 -> 3.4 s; benchmarks/NOTES.md "The offline bound's solve").
+    # scalar tape instead of the MX virtual machine. The same problem, 2.5-5x faster to
+    # solve (S1: 13-29 s -> 2-6 s); the evaluations round differently in the last bits,
+    # so where the problem has local optima of nearly equal cost Ipopt can end at another
+    # one (benchmarks/NOTES.md "The offline bound's solve").
     options = {"ipopt.max_iter": 3000, "ipopt.tol": 1e-8, "ipopt.print_level": 0,
                "ipopt.sb": "yes", "print_time": False, "ipopt.linear_solver": "mumps",
                "expand": True}
