@@ -35,6 +35,10 @@ ISSUE_17_BASE = "234a63d"
 
 
 def _worktree(rev: str, where: Path) -> Path:
+    known = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", "-q", f"{rev}^{{commit}}"],
+                           capture_output=True)
+    if known.returncode != 0:
+        raise SystemExit(f"compare_speed: {rev!r} is not a commit of {REPO}")
     path = where / rev.replace("/", "_")
     subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(path), rev],
                    check=True)
@@ -45,10 +49,14 @@ def _compare(tree: Path, scenario: str, seeds: str, out: Path) -> tuple[float, i
     """Wall seconds of one compare at ``tree`` and the number of runs it made."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import sys; from cosim.cli import main; sys.exit(main())",
-                    "compare", scenario, "--seeds", seeds, "--out", str(out)],
-                   cwd=tree, env=env, check=True, capture_output=True)
+    done = subprocess.run([sys.executable, "-c",
+                           "import sys; from cosim.cli import main; sys.exit(main())",
+                           "compare", scenario, "--seeds", seeds, "--out", str(out)],
+                          cwd=tree, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - started
+    if done.returncode != 0:
+        raise SystemExit(f"compare at {tree.name} failed (exit {done.returncode}):\n"
+                         + done.stderr[-2000:])
     runs = len(list((out / "runs").glob("*/summary.json")))
     return wall, runs
 
@@ -67,8 +75,10 @@ def main() -> int:
     runs: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as tmp_text:
         tmp = Path(tmp_text)
-        trees = {rev: _worktree(rev, tmp) for rev in walls}
+        trees: dict[str, Path] = {}
         try:
+            for rev in walls:
+                trees[rev] = _worktree(rev, tmp)
             for r in range(args.repeat):
                 for rev, tree in trees.items():
                     wall, n = _compare(tree, args.scenario, args.seeds, tmp / f"out-{r}-{tree.name}")
