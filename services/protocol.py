@@ -320,12 +320,13 @@ def _compile(spec) -> Callable[[Any], None]:
     if isinstance(spec, Obj):
         return _compile_fields(spec.fields)
     if isinstance(spec, List):
-        item_spec, max_len, check_item = spec.item, spec.max_len, _compile(spec.item)
+        max_len, check_item = spec.max_len, _compile(spec.item)
+        numbers_ok = _numbers_check(spec.item)
 
         def check_list(value):
             if not isinstance(value, (list, tuple)) or len(value) > max_len:
                 raise _Invalid(f"expected a list of at most {max_len} items")
-            if _numbers_ok(item_spec, value):
+            if numbers_ok is not None and numbers_ok(value):
                 return   # fast path for the long numeric lists of a plan
             for i, item in enumerate(value):
                 try:
@@ -371,25 +372,30 @@ def _compile_fields(fields: dict) -> Callable[[Any], None]:
     return check_map
 
 
-def _numbers_ok(item_spec, values) -> bool:
-    """True when every value is a finite in-range number (or [x, y] pair of them).
+def _numbers_check(item_spec) -> Callable[[Any], bool] | None:
+    """For a list of numbers (or of [x, y] pairs of them): a check that is True when every
+    item is a finite in-range number; None for other lists. Chosen once, at compile time.
 
-    Only a fast path: False sends the list through the general check, which then names the
+    Only a fast path: False sends the list through the item check, which then names the
     offending item. Written with C-level passes (map, min, max) rather than a Python loop
     per item: a plan's five lists of 40 numbers were ~80 % of decoding planner/command
     (benchmarks/NOTES.md "Decoding and validating a step"). bool is not a number here, as
     in check_num: type(True) is bool, not int."""
     if isinstance(item_spec, Num):
-        return _floats_ok(values, item_spec.lo, item_spec.hi)
+        lo, hi = item_spec.lo, item_spec.hi
+        return lambda values: _floats_ok(values, lo, hi)
     if isinstance(item_spec, Tuple) and all(isinstance(s, Num) for s in item_spec.items):
         n = len(item_spec.items)
-        if not values:
-            return True
-        if not set(map(type, values)) <= _SEQUENCE_TYPES or set(map(len, values)) != {n}:
-            return False
-        return all(_floats_ok(column, s.lo, s.hi)
-                   for column, s in zip(zip(*values), item_spec.items))
-    return False
+        bounds = tuple((s.lo, s.hi) for s in item_spec.items)
+
+        def pairs_ok(values) -> bool:
+            if not values:
+                return True
+            if not set(map(type, values)) <= _SEQUENCE_TYPES or set(map(len, values)) != {n}:
+                return False
+            return all(_floats_ok(column, lo, hi) for column, (lo, hi) in zip(zip(*values), bounds))
+        return pairs_ok
+    return None
 
 
 _NUMBER_TYPES = frozenset((float, int))
