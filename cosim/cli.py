@@ -251,7 +251,8 @@ def cmd_compare(args) -> int:
         print(f"cosim compare: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.scenario:
-        specs = compare.plan(args.scenario, seeds, out, methods=args.methods, extra=overrides)
+        specs = compare.plan(args.scenario, seeds, out, methods=args.methods, extra=overrides,
+                             from_twins=not args.run_every_policy)
         title_what = f"{name}: {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), psi = {psi:g} Mbps"
     else:
         name = f"random family 1-{n}"
@@ -260,7 +261,7 @@ def cmd_compare(args) -> int:
             path = out / "scenarios" / f"random-{k}.toml"
             random_scenario.write_data(k, data, path)
             specs += compare.plan(str(path), seeds or [k], out, methods=args.methods, extra=overrides,
-                                  label=f"random-{k}")
+                                  label=f"random-{k}", from_twins=not args.run_every_policy)
         title_what = (f"{n} random scenarios (experiments/random_scenario.py), "
                       f"{'seeds ' + ','.join(map(str, seeds)) if seeds else 'one seed each'}")
     results = _run_batch("compare", specs, out, _Progress(len(specs), f"compare {name}"),
@@ -274,6 +275,10 @@ def cmd_compare(args) -> int:
         "scenario": name, "scenario_file": str(args.scenario), "seeds": seeds,
         "random_scenarios": args.random_scenarios,
         "methods": list(args.methods), "overrides": [list(o) for o in overrides]})
+    derived = sum(1 for r in results if r.get("derived_from"))
+    if derived:
+        print(f"{derived} clip runs written from their report twins, which never met the power "
+              "limit (the same messages; --run-every-policy runs them)")
     print(f"wrote {csv_path} and {json_path} (runs in {out / 'runs'})")
     return EXIT_RUN_FAILED if agg["failed"] else EXIT_OK
 
@@ -442,6 +447,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="instead of SCENARIO: compare over N scenarios drawn from the random family "
                           "(cosim scenario random --seed 1..N)")
     _batch_args(cmp, default_methods=list(METHODS))
+    cmp.add_argument("--run-every-policy", action="store_true",
+                     help="run every clip run (default: a clip run whose report twin never met "
+                          "the power limit sends the same rates, so its trace is written from "
+                          "the twin's messages: experiments/policy_twin.py)")
     cmp.add_argument("--out", help="output directory (default runs/compare-<name>)")
     cmp.set_defaults(func=cmd_compare)
 

@@ -26,6 +26,7 @@ import multiprocessing
 import multiprocessing.util
 import os
 import signal
+import sys
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -84,6 +85,10 @@ class RunSpec:
     #: offline_optimum: the directory of the batch's proposed run of the same scenario and
     #: seed, whose targets it takes if that run has finished (else it runs it in-process).
     targets_from: str = field(default="", hash=False, compare=False)
+    #: a 'clip' run: the directory of the batch's 'report' run of the same method, scenario
+    #: and seed. If that run has finished and its power limit never bound, this run's trace
+    #: is written from its messages instead of running again (experiments/policy_twin.py).
+    policy_twin: str = field(default="", hash=False, compare=False)
 
 
 def _finished_summary(summary_path: Path, key: str) -> dict | None:
@@ -136,10 +141,14 @@ def run_one(spec: RunSpec, version: str, reuse_services: bool = True) -> dict:
     base = {**spec.labels, "run_key": key, "code_version": version, "out_dir": str(out),
             "overrides": {k: v for k, v in spec.overrides}}
     try:
-        pool = service_pool() if reuse_services else None
-        result = Lockstep(scenario, text, out, summary_fields={**base, "status": "ok"},
-                          pool=pool).run()
-        summary = {**result.summary, **base, "status": "ok"}
+        derived = _from_policy_twin(scenario, text, spec, version)
+        if derived is not None:
+            summary = {**derived, **base, "status": "ok"}
+        else:
+            pool = service_pool() if reuse_services else None
+            result = Lockstep(scenario, text, out, summary_fields={**base, "status": "ok"},
+                              pool=pool).run()
+            summary = {**result.summary, **base, "status": "ok"}
     except RunInterrupted:
         raise   # Ctrl-C: stop the batch, do not go on with the next run
     except RunError as exc:
@@ -151,6 +160,23 @@ def run_one(spec: RunSpec, version: str, reuse_services: bool = True) -> dict:
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     os.replace(tmp, summary_path)
     return {**summary, "reused": False}
+
+
+def _from_policy_twin(scenario, text: str, spec: RunSpec, version: str) -> dict | None:
+    """The summary of a clip run written from its finished report twin, or None (run it)."""
+    from experiments import policy_twin
+    if not (spec.policy_twin and policy_twin.can_derive(scenario)):
+        return None
+    _twin, twin_resolved = load_scenario(spec.scenario_path, policy_twin.twin_overrides(spec.overrides))
+    twin = _finished_summary(Path(spec.policy_twin) / "summary.json", run_key(twin_resolved, version))
+    if twin is None:
+        return None   # not finished (yet): the run is run
+    try:
+        return policy_twin.derive(scenario, text, Path(spec.out_dir), Path(spec.policy_twin), twin)
+    except policy_twin.UNREADABLE as exc:   # a damaged twin trace: run it instead
+        print(f"cosim: warning: {spec.out_dir}: its report twin's trace cannot be read ({exc}); "
+              "running it", file=sys.stderr, flush=True)
+        return None
 
 
 def _with_batch_targets(scenario, spec: RunSpec, version: str):

@@ -1,6 +1,8 @@
 """`cosim compare`: the three methods on the same seeds, under both power conventions.
 
-Every (method, power policy, seed) is one full run. Energies are reported under
+Every (method, power policy, seed) is one run. A clip run whose report twin never met the
+power limit is not repeated: its trace is written from the twin's identical messages
+(experiments/policy_twin.py; `--run-every-policy` runs it). Energies are reported under
 ``report`` (the paper's convention: a baseline may need more than 1 W, and that energy
 counts); lost data under ``clip`` (the radio obeys P_max and what it cannot send stays in
 the buffer, overflowing it). Final buffer and drain energy sit next to the energies so
@@ -50,7 +52,7 @@ CSV_FIELDS = ("scenario", "method", "power_policy", "seed", "status", "reached_g
               "final_buffer_Mb", "drain_energy_J", "max_buffer_Mb", "min_buffer_Mb",
               "power_violations", "max_tx_power_W", "nlos_steps", "nlos_tx_steps",
               "reverse_m", "slow_away_s", "min_clearance_m", "collisions", "cbf_interventions", "deadline_misses",
-              "solve_ms_median", "solve_ms_p95", "solve_ms_max", "out_dir")
+              "solve_ms_median", "solve_ms_p95", "solve_ms_max", "out_dir", "derived_from")
 
 
 def _field(summary: dict, name: str):
@@ -62,7 +64,9 @@ def _field(summary: dict, name: str):
 
 def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[str] = METHODS,
          policies: Sequence[str] = POLICIES, extra: Sequence[tuple[str, object]] = (),
-         label: str | None = None) -> list[RunSpec]:
+         label: str | None = None, from_twins: bool = True) -> list[RunSpec]:
+    """The runs of a compare, method by method, 'report' before 'clip'. ``from_twins``: a
+    clip run may be written from its report twin (experiments/policy_twin.py)."""
     specs = []
     for method in methods:
         for policy in policies:
@@ -70,6 +74,8 @@ def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[
                 runs = out / "runs" / label if label else out / "runs"
                 run_dir = runs / f"{method}-{policy}-s{seed}"
                 twin_dir = runs / f"proposed-{policy}-s{seed}"   # offline_optimum's targets
+                report_dir = runs / f"{method}-report-s{seed}"
+                from_report = from_twins and policy == "clip" and "report" in policies
                 specs.append(RunSpec(
                     scenario_path=str(scenario_path),
                     overrides=(*extra, ("planner.method", method), ("channel.power_policy", policy),
@@ -77,7 +83,8 @@ def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[
                     out_dir=str(run_dir),
                     labels={"method": method, "power_policy": policy, "seed": seed,
                             **({"family": label} if label else {})},
-                    targets_from=str(twin_dir) if method == "offline_optimum" else ""))
+                    targets_from=str(twin_dir) if method == "offline_optimum" else "",
+                    policy_twin=str(report_dir) if from_report else ""))
     return specs
 
 
