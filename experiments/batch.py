@@ -301,6 +301,29 @@ def _execute_on_cluster(specs, version, cluster, finished, reuse_services) -> No
             raise
 
 
+class _Order:
+    """The order runs start in: the batch's order, except that a run which takes something
+    from another run of the batch (its report twin, an offline_optimum's proposed run) waits
+    while that run is still running, and a later run goes first (with 2 jobs, report s1 and
+    s2 run side by side, and clip s1 would otherwise start beside s1 and repeat it)."""
+
+    def __init__(self, specs: Sequence[RunSpec]):
+        index = {spec.out_dir: i for i, spec in enumerate(specs)}
+        self.needs = [{index[d] for d in (spec.policy_twin, spec.targets_from) if d in index}
+                      for spec in specs]
+        self.left = list(range(len(specs)))
+
+    def next(self, running: Iterable[int]) -> int | None:
+        """The first run left that waits for none of ``running``; None if there is none."""
+        busy, waiting = set(running), set(self.left)
+        for k, i in enumerate(self.left):
+            if not self.needs[i] & (busy | waiting):
+                return self.left.pop(k)
+        if self.left and not busy:   # nothing to wait for (a run needing a later one)
+            return self.left.pop(0)
+        return None
+
+
 def _execute_locally(specs, version, jobs, finished, reuse_services) -> None:
     from orchestrator.lockstep import RunInterrupted
     # Spawned, not forked: a fork of a process that has a Zenoh session (a test runner, a
@@ -309,12 +332,14 @@ def _execute_locally(specs, version, jobs, finished, reuse_services) -> None:
                                mp_context=multiprocessing.get_context("spawn"))
     try:
         pending: dict[Future, int] = {}
-        todo: Iterable[int] = iter(range(len(specs)))
-        # Submit lazily, at most `jobs` at a time, so that an interrupt leaves no queue behind.
-        for i in todo:
-            pending[pool.submit(run_one, specs[i], version, reuse_services)] = i
-            if len(pending) >= jobs:
-                break
+        todo = _Order(specs)
+
+        def fill() -> None:
+            # Submit lazily, at most `jobs` at a time, so that an interrupt leaves no queue behind.
+            while len(pending) < jobs and (i := todo.next(running=pending.values())) is not None:
+                pending[pool.submit(run_one, specs[i], version, reuse_services)] = i
+
+        fill()
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
@@ -324,9 +349,7 @@ def _execute_locally(specs, version, jobs, finished, reuse_services) -> None:
                 except RunInterrupted:   # a worker was signalled directly: stop the batch too
                     raise _StopOnSignal.Signal("SIGTERM (to a worker)") from None
                 finished(i, result)
-                nxt = next(todo, None)
-                if nxt is not None:
-                    pending[pool.submit(run_one, specs[nxt], version, reuse_services)] = nxt
+            fill()
     except _StopOnSignal.Signal:
         _stop_workers(pool)
         # A run that was already closing completes; its result may never reach its future

@@ -93,3 +93,20 @@ def test_only_a_clip_run_in_lockstep_that_reads_the_policy_in_the_channel_alone_
     assert not policy_twin.can_derive(load_scenario(path)[0])                       # report
     assert policy_twin.twin_overrides((("seed", 2), ("channel.power_policy", "clip"))) == \
         (("seed", 2), ("channel.power_policy", "report"))
+
+
+def test_a_run_that_takes_from_another_starts_after_it():
+    from experiments.batch import _Order
+    run = lambda name, twin="", targets="": RunSpec("s.toml", (), name, policy_twin=twin,  # noqa: E731
+                                                    targets_from=targets)
+    specs = [run("report-1"), run("report-2"), run("clip-1", twin="report-1"),
+             run("clip-2", twin="report-2"), run("offline-1", targets="report-1"), run("other")]
+    order = _Order(specs)
+    assert order.next(running=[]) == 0
+    assert order.next(running=[0]) == 1
+    assert order.next(running=[0, 1]) == 5          # the clip and offline runs wait for theirs
+    assert order.next(running=[0, 5]) == 3          # report-2 has finished: clip-2
+    assert order.next(running=[0, 3]) is None       # everything left waits for report-1
+    assert order.next(running=[3]) == 2
+    assert order.next(running=[3, 2]) == 4
+    assert order.next(running=[]) is None
