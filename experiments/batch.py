@@ -304,8 +304,9 @@ def _execute_on_cluster(specs, version, cluster, finished, reuse_services) -> No
 class _Order:
     """The order runs start in: the batch's order, except that a run which takes something
     from another run of the batch (its report twin, an offline_optimum's proposed run) waits
-    while that run is still running, and a later run goes first (with 2 jobs, report s1 and
-    s2 run side by side, and clip s1 would otherwise start beside s1 and repeat it)."""
+    until that run has finished, and the next run that needs nothing unfinished goes first
+    (with 2 jobs, report s1 and s2 run side by side, and clip s1 would otherwise start
+    beside s1, find no finished twin and run in full)."""
 
     def __init__(self, specs: Sequence[RunSpec]):
         index = {spec.out_dir: i for i, spec in enumerate(specs)}
@@ -314,7 +315,8 @@ class _Order:
         self.left = list(range(len(specs)))
 
     def next(self, running: Iterable[int]) -> int | None:
-        """The first run left that waits for none of ``running``; None if there is none."""
+        """The first run left whose needed runs have all finished (none of them is in
+        ``running`` or still left); None if every run left waits."""
         busy, waiting = set(running), set(self.left)
         for k, i in enumerate(self.left):
             if not self.needs[i] & (busy | waiting):

@@ -154,6 +154,15 @@ def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_
         assert red["per_seed"][i] == pytest.approx(
             100 * (1 - by[("proposed", "report", s)] / by[("motion_baseline", "report", s)]))
     assert "total-energy reduction vs motion_baseline" in proc.stdout
+    # A clip run whose report twin never met the power limit is written from it (the
+    # proposed method's, here): the same figures, and it says so.
+    derived = [r for r in rows if r["derived_from"]]
+    assert {(r["method"], r["power_policy"]) for r in derived} >= {("proposed", "clip")}
+    for r in derived:
+        twin = next(t for t in rows if t["out_dir"] == r["derived_from"])
+        assert (twin["method"], twin["power_policy"], twin["seed"]) == (r["method"], "report", r["seed"])
+        assert float(r["total_energy_J"]) == float(twin["total_energy_J"])
+    assert f"{len(derived)} clip runs written from their report twins" in proc.stdout
     # stderr is a pipe: plain progress lines, no bar redrawn in place
     assert re.search(r"^compare short: 8/8 runs done \(0 failed\)", proc.stderr, re.M), proc.stderr
     assert "\r" not in proc.stderr

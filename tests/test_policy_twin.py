@@ -110,3 +110,14 @@ def test_a_run_that_takes_from_another_starts_after_it():
     assert order.next(running=[3]) == 2
     assert order.next(running=[3, 2]) == 4
     assert order.next(running=[]) is None
+
+
+def test_the_policy_is_read_where_can_derive_expects():
+    """A tripwire: can_derive rests on the policy being read by the channel's transmit rule
+    and offline_optimum's problem alone. A new reader must be added to can_derive."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    readers = {str(path.relative_to(root)) for path in (root / "services").rglob("*.py")
+               if "power_policy" in path.read_text(encoding="utf-8")}
+    assert readers == {"services/settings.py", "services/channel/model.py",
+                       "services/planner/offline.py"}, readers
