@@ -86,6 +86,8 @@ def derive(scenario: Scenario, scenario_text: str, out_dir: Path, twin_dir: Path
 
     ``twin_summary``: the twin's finished summary (the caller checks its run key)."""
     twin_trace = twin_dir / "trace.mcap"
+    # Two passes over the twin's trace (check, then write) rather than one into a list: a
+    # run's messages are never all held in memory (orchestrator/metrics.py, SummaryBuilder).
     if not (can_derive(scenario) and twin_trace.is_file() and limit_never_bound(twin_trace)):
         return None
     out_dir.mkdir(parents=True, exist_ok=True)
