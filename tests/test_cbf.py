@@ -300,15 +300,16 @@ def test_infeasible_case_brakes_within_limits(case):
     if case == "inside_heading_in":
         # full brake: the fastest admissible deceleration
         assert out.command.v_mps == pytest.approx(previous.v_mps - dv_max, abs=1e-6)
-    # ranking (4): the chosen command's predicted worst gap over the horizon is at least
-    # that of a full brake and that of the (clipped) nominal
+    # ranking (4): the chosen command's predicted intrusion into the true disc over the
+    # horizon is no deeper than that of a full brake and that of the (clipped) nominal
     filt = CbfFilter(scenario)
     alternatives = np.array([[previous.v_mps - dv_max, previous.omega_radps],
                              [min(nominal.v_mps, previous.v_mps + dv_max), 0.0],
                              [out.command.v_mps, out.command.omega_radps]])
-    values, _ = filt.rollout(obs, alternatives[:, 0], alternatives[:, 1])
-    worst = values.min(axis=2).max(axis=1)
-    assert worst[2] >= worst[:2].max() - 1e-3
+    _, _, clearance = filt.rollout(obs, alternatives[:, 0], alternatives[:, 1],
+                                   with_clearance=True)
+    intrusion = np.minimum(clearance.min(axis=2), 0.0).max(axis=1)
+    assert intrusion[2] >= intrusion[:2].max() - 1e-3
     assert math.isfinite(out.min_barrier) and out.min_barrier < 0.1
 
 
@@ -371,6 +372,24 @@ def test_paper_scenarios_with_a_straight_nominal(name, request):
     run = simulate(scenario, steps=scenario.max_steps, v0=0.0, noise_std_m=0.01, seed=1)
     assert min(run.true_h) >= 0.0
     assert run.reached_goal
+
+
+
+def test_closed_loop_fallback_does_not_ratchet_into_a_disc():
+    """Scenario 2's earlier layout at psi = 1000 Mbps, seed 20, proposed method, in process:
+    the planner reverses toward a person walking up behind the robot, with another ahead,
+    and no command keeps a way out for ~20 steps (infeasible). Ranked by the worst step of
+    (3), the fallback went a little deeper every step (7 steps inside r_safe, 0.292 m);
+    ranked by (4) it keeps out of the true disc."""
+    from orchestrator.inprocess import run_inprocess
+    from orchestrator.scenario import load_scenario
+    scenario, _ = load_scenario(helpers.SCENARIOS / "scenario2_spread.toml",
+                                [("buffer.psi_Mbps", 1000.0), ("seed", 20)])
+    summary = run_inprocess(scenario).summary
+    assert summary["cbf_infeasible"] >= 10          # the case is still the hard one
+    assert summary["collisions"] == 0
+    assert summary["min_clearance_m"] >= scenario.safety.r_safe_m
+    assert summary["reached_goal"]
 
 
 # ----------------------------------------------------------------------------- determinism

@@ -67,13 +67,26 @@ Step (one per control period):
     clipped nominal to it (SEGMENT_POINTS points). Status "filtered".
   * no safe candidate (infeasible, feasible = False, status "infeasible"): the candidate
     ranked lexicographically by                                                      (4)
-      1. the largest J(u_0) of (3), rounded to 1 mm (least predicted penetration over
-         the horizon: the maximin of the barrier over the next H steps, input limits kept),
-      2. the latest first violation max_b min{j : min_o g_o(j) < 0} (time to collision),
-      3. the cost.
-    J comes first because braking to postpone contact by a step (ranking by the first
-    violation) can brake the robot into a closing gap that the planner is escaping
-    (tried and dropped: benchmarks/NOTES.md "Safety filter").
+      1. the least intrusion into a true disc, D(u_0) = max_b min(0, min_{j,o}
+         |p_{k+j} - p^o_{k+j}| - r_safe), rounded to 1 mm (0 if a backup keeps out of
+         every true disc: the margin and tau_o left out),
+      2. the least total predicted penetration of (3) over the horizon,
+         P(u_0) = max_b sum_{j=1..H} min(0, min_o g_o(j)), rounded to 1 mm,
+      3. the latest first violation max_b min{j : min_o g_o(j) < 0} (time to collision),
+      4. the cost
+    (each of D, P and the first violation with its own best backup; input limits kept).
+    D first: a collision is a collision, however briefly, so driving on through a disc
+    (a short total) never beats braking in front of it. P, the total, and not the worst
+    step of (3) (J, the maximin, which ranked first until 2026-12-21): J ranks a plan
+    that stays inside for longer no worse than one that backs off sooner, as long as its
+    worst step is no deeper. In closed loop the promised recovery was postponed step
+    after step, and with tau_o taken anew from each step's depth the robot ratcheted into
+    a person's disc (scenario2_spread, psi = 1000 Mbps, seed 20: 7 collision steps with J,
+    none now; benchmarks/NOTES.md "Safety filter"). P counts every step a plan stays
+    inside, so a postponed recovery costs.
+    The penetration comes before the first violation because braking to postpone contact
+    by a step (ranking by the first violation) can brake the robot into a closing gap that
+    the planner is escaping (tried and dropped: benchmarks/NOTES.md "Safety filter").
     Typical outcomes: swerving at speed from a fast head-on obstacle, reversing from one
     that chases the robot, braking when inside a disc and heading in.
   * already inside a true disc (h < 0) with a safe (recovering) candidate: that candidate,
@@ -263,13 +276,16 @@ class CbfFilter:
         return Conditions(G, c)
 
     # ------------------------------------------------------------------ rollouts
-    def rollout(self, obs: Observation, cand_v: np.ndarray, cand_w: np.ndarray):
+    def rollout(self, obs: Observation, cand_v: np.ndarray, cand_w: np.ndarray,
+                with_clearance: bool = False):
         """Predicted barrier of every candidate first command followed by every backup.
 
         Returns (values, first_violation): values[c, b, t] = min over obstacles of
         s_o(t+1) - r_hor - tau_o, the signed gap (m) at step t+1 of candidate c followed by
         backup b (module docstring, (3)); first_violation[c, b] is the first t with a
-        negative value, H if there is none.
+        negative value, H if there is none. ``with_clearance``: also clearance[c, b, t] =
+        min over obstacles of s_o(t+1) - r_safe, the predicted distance to the true disc
+        (no margin, no tau), for the ranking (4).
         """
         dt, H = self.dt, self.horizon_steps
         robot = self.scenario.robot
@@ -277,7 +293,9 @@ class CbfFilter:
         C = len(cand_v)
         near = self.can_come_near(obs)
         if not near.any():   # every gap stays positive: safe, whatever the candidate
-            return np.full((C, self._n_backups, H), np.inf), np.full((C, self._n_backups), H)
+            values = np.full((C, self._n_backups, H), np.inf)
+            first = np.full((C, self._n_backups), H)
+            return (values, first, values) if with_clearance else (values, first)
         obstacles = [o for o, keep in zip(obs.obstacles, near) if keep]
         ox0 = np.array([o.x_m for o in obstacles])
         oy0 = np.array([o.y_m for o in obstacles])
@@ -298,19 +316,22 @@ class CbfFilter:
         th = np.full_like(v, pose.theta_rad)
         dv, dw = robot.accel_max_mps2 * dt, robot.alpha_max_radps2 * dt
         values = np.empty((C, self._n_backups, H))
+        clearance = np.empty((C, self._n_backups, H)) if with_clearance else None
         for t in range(H):
             x = x + v * np.cos(th) * dt
             y = y + v * np.sin(th) * dt
             th = th + w * dt
             ox, oy = ox0 + ovx * ((t + 1) * dt), oy0 + ovy * ((t + 1) * dt)
-            gap = np.hypot(x[..., None] - ox, y[..., None] - oy) - r - tau * shrink[t]
-            values[:, :, t] = gap.min(axis=2)
+            distance = np.hypot(x[..., None] - ox, y[..., None] - oy)
+            values[:, :, t] = (distance - r - tau * shrink[t]).min(axis=2)
+            if with_clearance:
+                clearance[:, :, t] = distance.min(axis=2) - self.r_safe
             v = np.clip(v + np.clip(target_v - v, -dv, dv), robot.v_min_mps, robot.v_max_mps)
             w = np.clip(w + np.clip(target_w - w, -dw, dw), -robot.omega_max_radps,
                         robot.omega_max_radps)
         negative = values < 0.0
         first = np.where(negative.any(axis=2), negative.argmax(axis=2), H)
-        return values, first
+        return (values, first, clearance) if with_clearance else (values, first)
 
     def can_come_near(self, obs: Observation) -> np.ndarray:
         """Per obstacle, whether any candidate and backup can bring a gap of (3) to zero
@@ -320,10 +341,11 @@ class CbfFilter:
 
             |p_k - p^o_k| - (v_reach + |v^o|) H dt - r > 0
 
-        stays positive at every step. Such an obstacle changes no safe/unsafe verdict, no
-        first violation and no J of an unsafe candidate (whose minimum is negative, so
-        another obstacle's): leaving it out of the rollout changes no output, and the cost
-        of a crowd grows with the people near the robot (tests/test_cbf.py checks both)."""
+        stays positive at every step (and so does its distance to the true disc, r_safe <
+        r). Such an obstacle changes no safe/unsafe verdict, no first violation and no D
+        or P of (4), which take only negative values (another obstacle's): leaving it out
+        of the rollout changes no output, and the cost of a crowd grows with the people
+        near the robot (tests/test_cbf.py checks both)."""
         robot, pose = self.scenario.robot, obs.pose
         v_reach = max(robot.v_max_mps, abs(robot.v_min_mps))
         travel = self.horizon_steps * self.dt
@@ -391,7 +413,8 @@ class CbfFilter:
         """(choice, status, feasible): the cheapest candidate that is safe over the horizon,
         moved to the closest safe point on the segment from the nominal (cand[0]) to it;
         with none safe, the ranked fallback (4)."""
-        values, first = self.rollout(obs, cand[:, 0], cand[:, 1])
+        values, first, clearance = self.rollout(obs, cand[:, 0], cand[:, 1],
+                                                with_clearance=True)
         ok = (first >= self.horizon_steps).any(axis=1)
         if ok.any():
             # inside a true disc already (h < 0): recovering, but reported as infeasible
@@ -404,11 +427,13 @@ class CbfFilter:
             seg = nominal + lam[:, None] * (best - nominal)
             seg_ok = self.safe(obs, seg[:, 0], seg[:, 1])
             return (seg[np.argmax(seg_ok)] if seg_ok.any() else best), status, feasible
-        # (4): the largest J (least predicted penetration over the horizon, to 1 mm),
-        # then the latest first violation, then the cost
-        t_best = first.max(axis=1)                                       # (C,)
-        horizon_min = values.min(axis=2).max(axis=1)                     # J, (C,)
-        order = np.lexsort((cost, -t_best, -np.round(horizon_min, 3)))
+        # (4): the least intrusion into a true disc (to 1 mm), then the least total predicted
+        # penetration of (3) over the horizon (to 1 mm), then the latest first violation,
+        # then the cost
+        t_best = first.max(axis=1)                                            # (C,)
+        intrusion = np.minimum(clearance.min(axis=2), 0.0).max(axis=1)        # D, (C,)
+        penetration = np.minimum(values, 0.0).sum(axis=2).max(axis=1)         # P, (C,)
+        order = np.lexsort((cost, -t_best, -np.round(penetration, 3), -np.round(intrusion, 3)))
         return cand[order[0]], "infeasible", False
 
     def _cost(self, cand: np.ndarray, nominal: Command) -> np.ndarray:
