@@ -49,7 +49,9 @@ def zenoh_config(mode: str, listen: list[str] | None = None,
                  connect: list[str] | None = None, config_file: str | None = None) -> zenoh.Config:
     """The session configuration of a participant.
 
-    Default (no file): loopback only, no multicast scouting, no ~500 ms scouting wait.
+    Default (no file): loopback only, no multicast scouting, no ~500 ms scouting wait, and
+    Zenoh's rx max_message_size at p.MAX_MESSAGE_BYTES (with Zenoh's 1 GiB, a stranger's
+    sustained flood of 8 MB messages made runs time out: services/protocol.py).
     With ``config_file`` (a Zenoh JSON5 configuration, e.g. deploy/*.json5 for several
     hosts with TLS and an ACL) the file is the base, and only the mode and the endpoints
     given here are set on top of it; an empty ``listen``/``connect`` keeps the file's.
@@ -68,6 +70,7 @@ def zenoh_config(mode: str, listen: list[str] | None = None,
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/delay", "0")
+    config.insert_json5("transport/link/rx/max_message_size", str(p.MAX_MESSAGE_BYTES))
     return config
 
 

@@ -178,6 +178,10 @@ def test_shipped_configs_parse_and_the_acl_follows_the_protocol(scenario1):
         assert _json(config, "transport/link/tls/enable_mtls") is True
         assert _json(config, "scouting/multicast/enabled") is False
         assert _json(config, "scouting/gossip/enabled") is False
+        assert _json(config, "transport/link/rx/max_message_size") == p.MAX_MESSAGE_BYTES
+    for mode in ("router", "client"):   # and the default (loopback) configuration
+        assert _json(zenoh_config(mode), "transport/link/rx/max_message_size") == \
+            p.MAX_MESSAGE_BYTES
     assert _json(service, "transport/link/tls/verify_name_on_connect") is True
     assert "SERVICE" in _json(service, "transport/link/tls/connect_certificate")
 

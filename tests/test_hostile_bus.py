@@ -303,6 +303,35 @@ def test_oversized_payloads_are_refused_and_memory_stays_bounded(clean, tmp_path
     assert _refused(attacked.summary) > 0
 
 
+def _large_flood(endpoint, stop, sent, _clean, _run):
+    """Payloads of 8 MB on the cycle's keys from two sessions, back to back for the whole
+    run. With Zenoh's default rx max_message_size (1 GiB) instead of p.MAX_MESSAGE_BYTES,
+    such a flood made a step time out in 8 of 15 runs (this test: 1 of 4)."""
+    def one(size):
+        session = _session(endpoint)
+        payload = b"\x91" + os.urandom(size)
+        try:
+            while not stop.is_set() and len(sent) < 50_000:
+                for topic in (p.TICK, p.WORLD_STATE, p.PLANNER_COMMAND, p.SAFETY_COMMAND,
+                              p.CHANNEL_TX):
+                    session.put(_key(topic), payload)
+                    sent.append(size)
+        finally:
+            _close(session)
+
+    floods = [threading.Thread(target=one, args=(8 << 20,)) for _ in range(2)]
+    for thread in floods:
+        thread.start()
+    for thread in floods:
+        thread.join()
+
+
+def test_a_sustained_flood_of_large_messages_neither_stalls_nor_changes_the_run(
+        clean, tmp_path, no_leftover_processes):
+    attacked, sent, rss = _attacked(clean, tmp_path, _large_flood)
+    _assert_unchanged(clean, attacked, sent, rss)
+
+
 def _fake_tokens(endpoint, stop, sent, _clean, _run):
     """Liveliness tokens on every service's key and the orchestrator's, declared and
     withdrawn over and over, from before the services start."""
