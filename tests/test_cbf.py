@@ -374,7 +374,6 @@ def test_paper_scenarios_with_a_straight_nominal(name, request):
     assert run.reached_goal
 
 
-
 def test_closed_loop_fallback_does_not_ratchet_into_a_disc():
     """Scenario 2's earlier layout at psi = 1000 Mbps, seed 20, proposed method, in process:
     the planner reverses toward a person walking up behind the robot, with another ahead,
