@@ -487,8 +487,8 @@ MAX_PAYLOAD_BYTES: dict[str, int] = {topic: _max_fields_size({**HEADER, **fields
 #: ``zenoh_config``; Zenoh's default is 1 GiB): over four times the largest valid payload
 #: with its tag, and the largest scenario a run serves (~100 kB with MAX_OBSTACLES people).
 #: Measured: a stranger's sustained flood of 8 MB payloads on the run's keys made 8 of 15
-#: short runs time out at a step without it (a service's input never arrived), none of 21
-#: with it. A single 8 MB message is still delivered with it (measured with a subscriber),
+#: short runs time out at a step without it (a service's input never arrived); with it,
+#: none of 18 (payloads of 8 MB, 2 MB, 600 kB and 500 kB). A single 8 MB message is still delivered with it (measured with a subscriber),
 #: so what the limit changes in Zenoh's transport is not established here; the gate still
 #: refuses every oversized payload (check_size). benchmarks/NOTES.md "A flood of large
 #: messages".
