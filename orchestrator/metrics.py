@@ -4,6 +4,11 @@ A run of K applied steps has messages for steps 0..K: step K carries the final s
 (the goal reached, or the time limit), and its commands are computed but never applied.
 Energies and counts are over the applied steps 0..K-1 (see services/world/energy.py for
 the energy model); buffer, clearance and collision figures are over the states 0..K.
+The motion is the one the world applied: command k is read from state k+1's
+``last_command``, after the world's limits (services/world/core.py ``limit``). A genuine
+run's safety/command passes those limits bit for bit, so this is the filter's command; a
+corrupt one that the world clamped is counted as corrected, and the energy is that of
+what the robot did.
 
 ``drain_energy_J``: nothing in the NMPC cost rewards an empty buffer, so a method can
 look cheap by arriving full (docs/model.md, "Energy"). This is the energy to send the final
@@ -116,11 +121,12 @@ class SummaryBuilder:
             self._put("buffer", k, m["buffer_Mb"])
             self._put("clearance", k, min((math.hypot(r["x_m"] - o["x_m"], r["y_m"] - o["y_m"])
                                            for o in m["obstacles"]), default=math.inf))
+            if k >= 1:   # the command applied at step k-1
+                self._put("v", k - 1, m["last_command"]["v_mps"])
+                self._put("omega", k - 1, m["last_command"]["omega_radps"])
             if self.final is None or k >= self.final["step"]:
                 self.final = m
         elif topic == p.SAFETY_COMMAND:
-            self._put("v", k, m["v_mps"])
-            self._put("omega", k, m["omega_radps"])
             self._put("intervened", k, m["intervened"])
             self._put("infeasible", k, not m["feasible"])
             self._put("fallback", k, m["nominal_source"] != "planner")
