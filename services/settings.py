@@ -206,8 +206,8 @@ class PlannerSettings:
                                  "the cheapest of a searched grid of wait-then-drive plans "
                                  "with the nominal obstacle motion known: a bound on any "
                                  "fixed-rate method), 'offline_optimum' (one optimal-control "
-                                 "problem over the whole mission with the noise-free obstacle "
-                                 "trajectories known, arriving with the proposed run and "
+                                 "problem over the whole mission with the obstacles' "
+                                 "trajectories known, their random walk included, arriving with the proposed run and "
                                  "delivering as much: a lower bound for the proposed NMPC)",
                      choices=METHODS)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)

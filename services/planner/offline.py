@@ -2,7 +2,8 @@
 
 A reference policy beyond the paper (issue 14): a lower bound for the proposed NMPC, so
 that its optimality gap can be stated. The planner knows in advance what no online
-method knows: the obstacles' noise-free trajectories c_o(k) = c_o + v_o k dt. It must
+method knows: the obstacles' trajectories c_o(k) as the world will move them, their seeded
+random walk included (it does not depend on the robot; docs/model.md decision 19). It must
 arrive by the same step K as the proposed run and deliver at least as much (its final
 buffer L_K is at most the proposed run's); the orchestrator measures both by running the
 proposed method first (planner.offline_arrival_s = 0; orchestrator/offline_targets.py).
@@ -10,6 +11,7 @@ proposed method first (planner.offline_arrival_s = 0; orchestrator/offline_targe
 Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
 
     min   sum_k ( m e^a_k + I e^b_k + 2 mu m g e^r_k ) dt  +  sum_k P_T(R_k, E[gamma](p_k, k)) dt
+          + REGULARISATION sum_k |(v, omega)_k - (v, omega)_{k-1}|^2
     s.t.  z_{k+1} = f(z_k, u_k)                                 (the world's Euler step)
           e^a_k >= v_k (v_k - v_{k-1}) / dt,  e^a_k >= 0         (epigraph of m max(v a, 0))
           e^b_k >= omega_k (omega_k - omega_{k-1}) / dt, e^b_k >= 0
@@ -17,13 +19,14 @@ Problem (stages k = 0..K-1, z = [x, y, theta, L], u = [v, omega, R], R in Gbps):
           u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max     (u_{-1} = [0, 0, psi])
           under power policy 'clip': the radio sends S_k <= R_k, S_k <= R^P_max(E[gamma](p_k, k))
           (the world's min), and S_k replaces R_k in the buffer and in P_T
-          0 <= L_k <= L_max - m_L,   L_K + sum_k o_k <= L_K^target + O^target + s,
+          0 <= L_k <= L_max - m_L,   L_K + sum_k o_k <= min(L_K^target, L_max - m_L) + O^target + s,
           s >= 0, cost DELIVERY_PENALTY s (delivered at least as much)
           o_k >= 0, sum_k o_k <= O^target + e, e >= 0, cost DELIVERY_PENALTY e
                     (overflow, subtracted from L_{k+1}; only when the proposed run lost
                     O^target > 0: the excess e keeps the problem feasible where the
                     model's wider shadows leave no plan that loses no more)
-          |p_k - c_o(k)|^2 >= (r_safe + m_c)^2,  p_k in the workspace   (k >= 1)
+          |p_k - c_o(k)|^2 >= (r_safe + m_c + EXTRA_CLEARANCE_M)^2,  p_k in the workspace   (k >= 1)
+                    (once more without EXTRA_CLEARANCE_M if Ipopt does not converge: solve)
           |p_k - goal| >= goal_tolerance + m_a (k < K),  |p_K - goal| <= goal_tolerance - m_a
 
 Under the default power policy 'report' the proposed method may send above P_max and pays
@@ -37,11 +40,12 @@ same holds for the excess loss e (status 'lost_X_Mb_more').
 
 The epigraph variables make the motion energy, the paper's Pioneer model with its max()
 terms, exact at the optimum without smoothing it. E[gamma] is the NMPC's own prediction
-model (expected gain, smooth LOS blend with the same blocking margin); P_T and R^P_max
-are the NMPC's expressions (services/planner/nmpc.py).
+model (expected gain, smooth LOS blend with the same blocking margin) with a sharper blend
+(LOS_SHARPNESS_PER_M = 60 per m against the NMPC's 20); P_T and R^P_max are the NMPC's
+expressions (services/planner/nmpc.py).
 
-Solved by Ipopt from the proposed NMPC's own closed loop against the nominal obstacles
-(no noise, no filter), padded or cut to K steps: the problem is nonconvex, so the answer
+Solved by Ipopt from the proposed NMPC's own closed loop against the same obstacle
+trajectories (no fading, no filter), for K steps (standing still once at the goal): the problem is nonconvex, so the answer
 is the best plan near the proposed method's, a local optimum. In the run, the plan is
 followed with a trajectory-tracking feedback (zero when the robot is on the plan) so
 that the obstacles' noise and any safety-filter correction do not leave it off its path;
