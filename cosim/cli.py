@@ -48,6 +48,30 @@ def _positive_int(text: str) -> int:
     return value
 
 
+#: More random scenarios than this in one compare is a typo, not a study (each is drawn and
+#: validated before anything runs).
+MAX_RANDOM_SCENARIOS = 10_000
+
+
+def _scenario_count(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_RANDOM_SCENARIOS:
+        raise argparse.ArgumentTypeError(f"{value}: at most {MAX_RANDOM_SCENARIOS:,} scenarios")
+    return value
+
+
+def _seed(text: str) -> int:
+    """One seed, in the range a scenario's seed takes."""
+    from services.settings import SEED_MAX
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{value}: a seed is in 0..{SEED_MAX}")
+    return value
+
+
 def _safe_start(scenario, args, source: str | None = None) -> None:
     """An obstacle's safety disc on the start or the goal is refused (ScenarioError)."""
     if not getattr(args, "allow_unsafe_start", False):
@@ -443,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--seeds", type=_seeds, default=None,
                      help="e.g. 1-20 (default for a scenario file), 1,4,9; with --random-scenarios "
                           "the default is one run per scenario with its own seed")
-    cmp.add_argument("--random-scenarios", type=_positive_int, metavar="N",
+    cmp.add_argument("--random-scenarios", type=_scenario_count, metavar="N",
                      help="instead of SCENARIO: compare over N scenarios drawn from the random family "
                           "(cosim scenario random --seed 1..N)")
     _batch_args(cmp, default_methods=list(METHODS))
@@ -518,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
                                           "lie on the reference path, goal in LOS at arrival. The "
                                           "distribution is documented in experiments/random_scenario.py "
                                           "and docs/scenarios.md.")
-    rnd.add_argument("--seed", type=int, required=True, help="family seed (also the scenario's seed)")
+    rnd.add_argument("--seed", type=_seed, required=True, help="family seed (also the scenario's seed)")
     rnd.add_argument("--out", required=True, help="TOML file to write (refused if it exists)")
     rnd.add_argument("--force", action="store_true", help="replace an existing --out file")
     rnd.set_defaults(func=cmd_scenario_random)

@@ -54,26 +54,35 @@ def run_key(resolved: dict, version: str) -> str:
     return hashlib.sha256(blob).hexdigest()[:20]
 
 
+#: More seeds than this in one batch is a typo (an extra digit), not a study.
+MAX_SEEDS = 100_000
+
+
 def parse_seeds(text: str) -> list[int]:
-    """'1-20', '3', '1,4,9', '1-5,10-12' -> sorted unique seeds."""
-    seeds: set[int] = set()
+    """'1-20', '3', '1,4,9', '1-5,10-12' -> sorted unique seeds, each within the scenario's
+    range (0..SEED_MAX), at most MAX_SEEDS of them (checked before a range is expanded)."""
+    from services.settings import SEED_MAX
+    example = "write e.g. 1-20, 1,4,9 or 1-5,10"
+    if not text.strip():
+        raise ValueError(f"seeds {text!r}: no seed given; {example}")
+    ranges: list[tuple[int, int]] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
-            continue
+            raise ValueError(f"seeds {text!r}: an empty item between commas; {example}")
         try:
-            if "-" in part:
-                lo, hi = (int(x) for x in part.split("-", 1))
-                if hi < lo:
-                    raise ValueError
-                seeds.update(range(lo, hi + 1))
-            else:
-                seeds.add(int(part))
+            lo, hi = (int(x) for x in part.split("-", 1)) if "-" in part[1:] else (int(part),) * 2
         except ValueError:
-            raise ValueError(f"seeds {text!r}: write e.g. 1-20, 1,4,9 or 1-5,10") from None
-    if not seeds or min(seeds) < 0:
-        raise ValueError(f"seeds {text!r}: need at least one non-negative seed")
-    return sorted(seeds)
+            raise ValueError(f"seeds {text!r}: {part!r} is not a seed or a range; {example}") from None
+        if lo < 0 or hi < lo:
+            raise ValueError(f"seeds {text!r}: {part!r}: seeds are non-negative and a range "
+                             f"goes up (LO-HI with LO <= HI); {example}")
+        if hi > SEED_MAX:
+            raise ValueError(f"seeds {text!r}: {hi} is above the largest seed, {SEED_MAX}")
+        ranges.append((lo, hi))
+    if sum(hi - lo + 1 for lo, hi in ranges) > MAX_SEEDS:
+        raise ValueError(f"seeds {text!r}: more than {MAX_SEEDS:,} seeds; give a smaller range")
+    return sorted({seed for lo, hi in ranges for seed in range(lo, hi + 1)})
 
 
 @dataclass(frozen=True)

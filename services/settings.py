@@ -37,6 +37,11 @@ METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only", "best_fi
            "offline_optimum")
 BASELINES = METHODS[1:]
 
+#: The largest seed (numpy's SeedSequence takes any non-negative integer; the wire format's
+#: integers are int64).
+SEED_MAX = 2**63 - 1
+
+
 class ScenarioError(ValueError):
     """A scenario value that is unknown, of the wrong type or out of range.
 
@@ -54,6 +59,11 @@ class ScenarioError(ValueError):
     def _text(self) -> str:
         where = f"{self.source}: " if self.source else ""
         return f"{where}key '{self.key}' = {self.value!r}: {self.allowed}"
+
+    def __reduce__(self):
+        # Raised in a batch's worker process, it must cross back to the parent whole (the
+        # default reduce calls ScenarioError(text) and the pool breaks).
+        return ScenarioError, (self.key, self.value, self.allowed, self.source)
 
     def with_source(self, source: str) -> "ScenarioError":
         return ScenarioError(self.key, self.value, self.allowed, source)
@@ -386,7 +396,7 @@ class Scenario:
     dt_s: float = _f(0.1, "lockstep period Delta t", lo=0.001, hi=10.0)
     max_duration_s: float = _f(60.0, "the run stops here if the goal is not reached",
                                lo=0.001, hi=1e5)
-    seed: int = _f(1, "seed of every random stream (obstacle noise, fading)", lo=0, hi=2**63 - 1)
+    seed: int = _f(1, "seed of every random stream (obstacle noise, fading)", lo=0, hi=SEED_MAX)
     workspace: tuple[float, float, float, float] = _f(
         (0.0, 10.0, 0.0, 10.0), "[x_min, x_max, y_min, y_max] of the area the robot must stay in",
         length=4, lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)

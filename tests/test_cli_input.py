@@ -248,6 +248,21 @@ def test_compare_over_zero_random_scenarios_is_refused(work):
     assert files_below(work) == set()
 
 
+def test_seeds_a_scenario_would_refuse_are_refused_before_a_batch_starts(work):
+    # Once a traceback from a worker (the seed checked only there) and a broken pool.
+    too_big = str(2**63)
+    refused(cosim("compare", SCENARIO1, "--seeds", too_big, cwd=work), "--seeds", too_big,
+            "largest seed")
+    refused(cosim("sweep", SCENARIO1, "--grid", "buffer.psi_Mbps=500", "--seeds", "1-99999999999",
+                  cwd=work), "--seeds", "more than 100,000 seeds")
+    refused(cosim("compare", "--random-scenarios", "100000000", cwd=work), "--random-scenarios",
+            "at most 10,000")
+    for seed in ("-3", too_big):
+        refused(cosim("scenario", "random", f"--seed={seed}", "--out", "s.toml", cwd=work),
+                "--seed", seed)
+    assert files_below(work) == set()
+
+
 def test_plot_refuses_an_unknown_method(work):
     refused(cosim("plot", REPO / "data", "--method", "fastest", cwd=work), "--method", "fastest",
             "proposed")

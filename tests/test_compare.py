@@ -17,7 +17,7 @@ import pytest
 from experiments import compare, random_scenario, stats, sweep
 from tests.helpers import SCENARIOS
 from experiments.batch import code_version, execute, parse_seeds, run_key
-from services.settings import Scenario
+from services.settings import Scenario, ScenarioError
 
 
 def test_estimate_hand_computed():
@@ -78,9 +78,16 @@ def test_aggregate_pairs_by_seed_and_flags_worse_runs():
 
 def test_seed_and_grid_parsing():
     assert parse_seeds("1-3,7,5-6") == [1, 2, 3, 5, 6, 7]
-    for bad in ("", "3-1", "a", "-2"):
+    for bad in ("", "3-1", "a", "-2", "1,,2", "1-2-3", "99999999999999999999"):
         with pytest.raises(ValueError):
             parse_seeds(bad)
+    # A typo's range is refused before it is expanded (it would take minutes and gigabytes).
+    with pytest.raises(ValueError, match="more than 100,000 seeds"):
+        parse_seeds("1-99999999999")
+    # A refusal raised in a batch's worker crosses back to the parent whole.
+    import pickle
+    error = pickle.loads(pickle.dumps(ScenarioError("seed", -1, "at least 0", "s.toml")))
+    assert (error.key, error.value, error.allowed, error.source) == ("seed", -1, "at least 0", "s.toml")
     assert sweep.parse_grid("buffer.psi_Mbps=100,500,1000") == ("buffer.psi_Mbps", [100, 500, 1000])
     assert sweep.parse_grid("robot.goal=[9, 5],[9, 6]") == ("robot.goal", [[9, 5], [9, 6]])
     assert sweep.parse_grid("planner.method=proposed,comm_baseline")[1] == ["proposed", "comm_baseline"]
