@@ -38,11 +38,15 @@ def _version() -> str:
     return f"cosim (mmwave-cosim) {number}, protocol version {p.PROTOCOL_VERSION}"
 
 
-def _positive_int(text: str) -> int:
+def _integer(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def _positive_int(text: str) -> int:
+    value = _integer(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value}: need at least 1")
     return value
@@ -63,10 +67,7 @@ def _scenario_count(text: str) -> int:
 def _seed(text: str) -> int:
     """One seed, in the range a scenario's seed takes."""
     from services.settings import SEED_MAX
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    value = _integer(text)
     if not 0 <= value <= SEED_MAX:
         raise argparse.ArgumentTypeError(f"{value}: a seed is in 0..{SEED_MAX}")
     return value
