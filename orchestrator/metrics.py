@@ -292,7 +292,8 @@ def format_summary(s: dict) -> str:
         f"  link     {s['nlos_steps']} NLOS steps, {s['nlos_tx_steps']} sending in NLOS, "
         f"{s['power_violations']} power violations (max {s['max_tx_power_W']:.3g} W)",
         f"  safety   min clearance {s['min_clearance_m']:.2f} m, {s['collisions']} collision steps, "
-        f"{s['cbf_interventions']} CBF interventions",
+        f"{s['cbf_interventions']} CBF interventions, {s['cbf_infeasible']} infeasible "
+        f"(no command safe over the filter's horizon)",
     ]
     sm = s["solve_ms"]
     if sm["median"] is not None:
