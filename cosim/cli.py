@@ -64,6 +64,42 @@ def _scenario_count(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    value = _integer(text)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{value}: a TCP port is in 1..65535")
+    return value
+
+
+def _check_run_options(args) -> None:
+    """What `cosim run` would otherwise find out only once it has started (OutputError):
+    a port already taken, a Zenoh configuration that does not load, a secret file that
+    would be refused."""
+    import socket
+    for option, port in (("--port", args.port), ("--live", args.live)):
+        if port is None:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError as exc:
+                raise OutputError(f"{option} {port}: 127.0.0.1:{port} cannot be used "
+                                  f"({exc.strerror}); give another port") from None
+    if args.zenoh_config:
+        import zenoh
+        try:
+            zenoh.Config.from_file(args.zenoh_config)
+        except Exception as exc:  # noqa: BLE001 - Zenoh's ZError names the cause
+            reason = str(exc).split(" at /", 1)[0]   # without the Rust source location
+            raise OutputError(f"--zenoh-config {args.zenoh_config}: {reason}") from None
+    if args.secret_file and Path(args.secret_file).exists():
+        from services.runtime import read_secret
+        try:
+            read_secret(args.secret_file, from_stdin=False)
+        except p.ProtocolError as exc:
+            raise OutputError(str(exc)) from None
+
+
 def _seed(text: str) -> int:
     """One seed, in the range a scenario's seed takes."""
     from services.settings import SEED_MAX
@@ -146,6 +182,7 @@ def cmd_run(args) -> int:
         _safe_start(scenario, args)
         if args.run_id is not None:
             p.check_run_id(args.run_id)
+        _check_run_options(args)
         out = check_output_dir(Path(args.out) if args.out else Path("runs") / (
             f"{scenario.name}-{scenario.planner.method}-s{scenario.seed}"))
     except (ScenarioError, OutputError) as exc:
@@ -169,15 +206,24 @@ def cmd_run(args) -> int:
                           zenoh_config_file=args.zenoh_config,
                           secret_file=args.secret_file, live_port=args.live).run()
     except RunInterrupted as exc:
-        print(f"\ncosim run: {exc}; the trace is closed and readable: {out / 'trace.mcap'} "
-              f"(fault record {out / 'fault.json'})", file=sys.stderr)
+        trace, fault = out / "trace.mcap", out / "fault.json"
+        where = (f"the trace is closed and readable: {trace}" if trace.is_file()
+                 else "no trace was written yet")
+        print(f"\ncosim run: {exc}; {where}" + (f" (fault record {fault})" if fault.is_file() else ""),
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     except RunError as exc:
         if progress and sys.stderr.isatty():
             print(file=sys.stderr)
         print(f"cosim run: failed: {exc}", file=sys.stderr)
-        print(f"cosim run: the robot was commanded to stop; everything recorded before the fault "
-              f"is in {out / 'trace.mcap'}; fault record {out / 'fault.json'}", file=sys.stderr)
+        written = [str(f) for f in (out / "trace.mcap", out / "fault.json") if f.is_file()]
+        if exc.step is not None:
+            print(f"cosim run: the robot was commanded to stop; everything recorded before the "
+                  f"fault is in {' and '.join(written) or 'nothing (no file was written)'}",
+                  file=sys.stderr)
+        elif written:
+            print(f"cosim run: it failed during start-up; written: {' and '.join(written)}",
+                  file=sys.stderr)
         return EXIT_RUN_FAILED
     if progress and sys.stderr.isatty():
         print(file=sys.stderr)
@@ -430,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="output directory (default runs/<name>-<method>-s<seed>; "
                                    "files of an earlier run there are replaced)")
     run.add_argument("--run-id", help="the run's id in the Zenoh keys (default: generated)")
-    run.add_argument("--port", type=int, help="the orchestrator's loopback port (default: a free one)")
+    run.add_argument("--port", type=_port, help="the orchestrator's loopback port (default: a free one)")
     run.add_argument("--external-services", action="store_true",
                      help="do not start the services; wait for services started by hand with "
                           "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT "
@@ -442,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-config", metavar="FILE",
                      help="the orchestrator's Zenoh JSON5 configuration (router with TLS and an ACL "
                           "for services on other hosts: see deploy/); implies --external-services")
-    run.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+    run.add_argument("--live", nargs="?", type=_port, const=8765, default=None, metavar="PORT",
                      help="serve the run's channels (the same as the trace's) over the Foxglove "
                           "WebSocket protocol on ws://127.0.0.1:PORT (default 8765) while it runs; "
                           "in Foxglove: Open connection > Foxglove WebSocket")
@@ -562,7 +608,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
+    try:
+        parser = build_parser()   # imports what the commands' options need
+    except KeyboardInterrupt:
+        print("cosim: interrupted while starting; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if argv[:1] == ["service"]:
         if argv[1:2] in (["-h"], ["--help"]):
             parser.service_parser.print_help()
@@ -575,6 +625,11 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:   # `cosim ... | head`: the reader left; no traceback for that
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
+    except KeyboardInterrupt:
+        # Outside a run's or a batch's own handling (which close the trace and say what is
+        # on disk): while a scenario loads, a plot draws, a trace is read.
+        print(f"\ncosim {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -99,7 +99,7 @@ class _Interrupts:
         if self.deferred and self.count == 0 and not self.run.closing:
             self.count = 1   # a second Ctrl-C from here on forces the exit
             step = self.run.current_step
-            raise RunInterrupted(f"interrupted by {self.deferred} at step {step}",
+            raise RunInterrupted(f"interrupted by {self.deferred} {_when(step)}",
                                  service="orchestrator", step=step, kind="interrupted")
 
     def _handle(self, signum, _frame):
@@ -119,7 +119,7 @@ class _Interrupts:
             print("cosim: second interrupt: forced exit", file=sys.stderr, flush=True)
             os._exit(130)
         name = signal.Signals(signum).name
-        raise RunInterrupted(f"interrupted by {name} at step {self.run.current_step}",
+        raise RunInterrupted(f"interrupted by {name} {_when(self.run.current_step)}",
                              service="orchestrator", step=self.run.current_step, kind="interrupted")
 
     def __enter__(self):
@@ -147,6 +147,10 @@ class RunResult:
         orchestrator does not keep a run's messages (its memory stays flat in run length)."""
         from orchestrator.recorder import read_messages
         return [(p.topic_of(self.summary["run_id"], k), m) for k, _t, m in read_messages(self.trace_path)]
+
+
+def _when(step: int | None) -> str:
+    return "during start-up (before step 0)" if step is None else f"at step {step}"
 
 
 def free_port() -> int:
@@ -284,7 +288,7 @@ class Lockstep:
             except subprocess.TimeoutExpired:
                 pass
         code = proc.poll() if proc else None
-        when = "before the run started" if step is None else f"at step {step}"
+        when = _when(step)
         tail = _log_tail(self.out_dir / "logs" / f"{name}.log")
         return RunError(f"service '{name}' stopped {when}"
                         + (f" (exit code {code})" if code is not None else "")
@@ -358,8 +362,7 @@ class Lockstep:
         fault: RunError | None = None
         failed = False   # ended by anything else (an interrupt, a bug)
         try:
-            session = self._session = self.pool.session if self.pool is not None else zenoh.open(
-                zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
+            session = self._session = self.pool.session if self.pool is not None else self._open_router(listen)
             config_payload = msgpack.packb(sc.to_dict(), use_bin_type=True)
             config_key = p.config_key(self.run_id)
             config_tag = p.seal(self.secret, config_key, config_payload)
@@ -473,6 +476,14 @@ class Lockstep:
             recorder.write(p.FAULT, stop)
             recorder.add_metadata("fault", {k: str(v) for k, v in record.items()})
         (self.out_dir / "fault.json").write_text(json.dumps(record, indent=2) + "\n")
+
+    def _open_router(self, listen: list[str]) -> zenoh.Session:
+        try:
+            return zenoh.open(zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
+        except zenoh.ZError as exc:   # e.g. the port was taken since the CLI checked it
+            reason = str(exc).split(" at /", 1)[0]   # without the Rust source location
+            raise RunError(f"cannot open the run's Zenoh router on {', '.join(listen)}: {reason}",
+                           service="orchestrator", kind="startup") from None
 
     def _publish(self, session: zenoh.Session, topic: str, message: dict) -> None:
         """Put on a publisher declared once per topic (cheaper than session.put per call)."""

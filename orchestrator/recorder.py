@@ -410,7 +410,9 @@ def trace_info(path: str | Path) -> dict:
             entry["messages"] += 1
             first = message.log_time if first is None else min(first, message.log_time)
             last = message.log_time if last is None else max(last, message.log_time)
-            if p.topic_of_trace(channel.topic) is not None:
+            # A step counts once the world has produced its state (a run stopped during
+            # start-up has a fault record and no step).
+            if p.topic_of_trace(channel.topic) == p.WORLD_STATE:
                 steps.add(json.loads(message.data)["step"])
     meta = read_metadata(path)
     resolved = json.loads(meta.get("scenario", {}).get("resolved_json", "null") or "null")
@@ -422,7 +424,8 @@ def trace_info(path: str | Path) -> dict:
         outcome = {k: s[k] for k in ("reached_goal", "steps", "duration_s", "motion_energy_J",
                                      "comm_energy_J", "total_energy_J", "sent_Mb", "lost_Mb",
                                      "final_buffer_Mb", "nlos_tx_steps", "power_violations",
-                                     "min_clearance_m", "collisions", "cbf_interventions")}
+                                     "min_clearance_m", "collisions", "cbf_interventions",
+                                     "cbf_infeasible")}
     return {
         "file": str(path), "bytes": path.stat().st_size,
         "start_s": (first or 0) / 1e9, "end_s": (last or 0) / 1e9,
@@ -458,8 +461,12 @@ def format_trace_info(info: dict) -> str:
                   f"{o['final_buffer_Mb']:.0f} Mb; {o['nlos_tx_steps']} steps sending in NLOS, "
                   f"{o['power_violations']} power violations",
                   f"  min clearance {o['min_clearance_m']:.2f} m, {o['collisions']} collision steps, "
-                  f"{o['cbf_interventions']} CBF interventions"]
+                  f"{o['cbf_interventions']} CBF interventions, {o['cbf_infeasible']} infeasible"]
+    elif info["steps"] == 0:
+        lines.append("outcome:   none (the run stopped before its first step)")
     if info["fault"]:
-        lines.append(f"fault:     {info['fault'].get('kind')} of {info['fault'].get('service')} at step "
-                     f"{info['fault'].get('step')}: {info['fault'].get('reason', '')[:200]}")
+        step = info["fault"].get("step")
+        when = "during start-up (before step 0)" if step in (None, "None") else f"at step {step}"
+        lines.append(f"fault:     {info['fault'].get('kind')} of {info['fault'].get('service')} {when}: "
+                     f"{info['fault'].get('reason', '')[:200]}")
     return "\n".join(lines)

@@ -7,6 +7,7 @@ import array
 import fcntl
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -297,3 +298,44 @@ def test_warnings_name_their_run(work, no_leftover_processes):
     assert result.returncode == 0, result.stderr
     warnings = [line for line in result.stderr.splitlines() if "warning" in line]
     assert warnings and all("run warned-run-7" in line for line in warnings), result.stderr
+
+
+def test_run_options_that_cannot_work_are_refused_before_anything_starts(work):
+    import socket
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for option in ("--port", "--live"):
+            refused(cosim("run", SCENARIO1, option, port, "--out", "r", cwd=work), option, str(port),
+                    "cannot be used")
+    refused(cosim("run", SCENARIO1, "--port", "99999", "--out", "r", cwd=work), "--port", "1..65535")
+    refused(cosim("run", SCENARIO1, "--zenoh-config", "missing.json5", "--out", "r", cwd=work),
+            "--zenoh-config missing.json5", "No such file")
+    secret = work / "shared.secret"
+    secret.write_text(protocol.secret_text(protocol.new_secret()) + "\n")
+    secret.chmod(0o644)
+    refused(cosim("run", SCENARIO1, "--external-services", "--secret-file", secret, "--out", "r",
+                  cwd=work), "--secret-file", "readable by other users")
+    assert files_below(work) == {Path("shared.secret")}
+
+
+def test_an_interrupt_during_start_up_says_so_and_leaves_a_trace_that_reads(work, no_leftover_processes):
+    # --external-services: the orchestrator opens its trace and then waits for services that
+    # nobody starts, so the interrupt surely comes during start-up.
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(SCENARIO1),
+                             "--external-services", "--out", "r"], cwd=work, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert "waiting for services" in proc.stderr.readline()
+        proc.send_signal(signal.SIGINT)
+        _out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted by SIGINT during start-up (before step 0)" in err and "at step None" not in err
+    info = cosim("trace", "info", "r", cwd=work)
+    assert info.returncode == 0, info.stderr
+    assert "0 steps" in info.stdout and "outcome:   none" in info.stdout
+    assert "during start-up (before step 0)" in info.stdout
