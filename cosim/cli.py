@@ -383,14 +383,28 @@ def cmd_sweep(args) -> int:
             scenario, _ = load_scenario(args.scenario, [*overrides, *point.items()])
             _safe_start(scenario, args)
             points[reductions.point_key(point)] = scenario
+        if args.cluster:
+            from experiments.batch import ClusterError, check_cluster_address
+            try:
+                check_cluster_address(args.cluster)
+            except ClusterError as exc:
+                raise OutputError(str(exc)) from None
         out = check_output_dir(Path(args.out) if args.out else Path("runs") / f"sweep-{scenario.name}")
     except ValueError as exc:  # ScenarioError and OutputError are ValueErrors
         print(f"cosim sweep: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     specs = sweep.plan(args.scenario, grid, args.methods, args.seeds, out, extra=overrides)
-    results = _run_batch("sweep", specs, out, _Progress(len(specs), f"sweep {scenario.name}"),
-                         jobs=args.jobs, cluster=args.cluster,
-                         reuse_services=not args.fresh_processes)
+    from experiments.batch import ClusterError
+    if args.cluster:
+        print(f"cosim sweep: connecting to the Dask scheduler at {args.cluster} (up to 30 s)",
+              file=sys.stderr, flush=True)
+    try:
+        results = _run_batch("sweep", specs, out, _Progress(len(specs), f"sweep {scenario.name}"),
+                             jobs=args.jobs, cluster=args.cluster,
+                             reuse_services=not args.fresh_processes)
+    except ClusterError as exc:
+        print(f"cosim sweep: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if isinstance(results, int):
         return results
     path = sweep.write_csv(out / "sweep.csv", [k for k, _ in grid], results)

@@ -297,9 +297,34 @@ def execute(specs: Sequence[RunSpec], jobs: int | None = None, cluster: str | No
     return results  # type: ignore[return-value]
 
 
+class ClusterError(RuntimeError):
+    """The Dask scheduler given as ``cluster`` cannot be used (not installed, a malformed
+    address, not reachable); nothing has run."""
+
+
+def check_cluster_address(cluster: str) -> None:
+    """Raise ClusterError unless Dask is installed and ``cluster`` is a scheduler address."""
+    try:
+        from distributed.comm.addressing import parse_address, parse_host_port
+    except ImportError:
+        raise ClusterError(f"--cluster {cluster}: needs Dask distributed on this machine: "
+                           "pip install -e '.[cluster]'") from None
+    try:
+        scheme, location = parse_address(cluster)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)
+    except ValueError as exc:
+        raise ClusterError(f"--cluster {cluster}: {exc}; write e.g. tcp://HOST:8786") from None
+
+
 def _execute_on_cluster(specs, version, cluster, finished, reuse_services) -> None:
+    check_cluster_address(cluster)
     from dask.distributed import Client, as_completed
-    with Client(cluster) as client:
+    try:
+        client = Client(cluster)
+    except (OSError, TimeoutError) as exc:
+        raise ClusterError(f"--cluster {cluster}: cannot reach the Dask scheduler ({exc})") from None
+    with client:
         futures = {client.submit(run_one, spec, version, reuse_services, pure=False): i
                    for i, spec in enumerate(specs)}
         try:

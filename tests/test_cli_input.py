@@ -264,6 +264,12 @@ def test_seeds_a_scenario_would_refuse_are_refused_before_a_batch_starts(work):
     assert files_below(work) == set()
 
 
+def test_a_malformed_cluster_address_is_refused(work):
+    refused(cosim("sweep", SCENARIO1, "--grid", "buffer.psi_Mbps=500", "--cluster", "foo",
+                  "--out", "s", cwd=work), "--cluster foo", "tcp://HOST:8786")
+    assert files_below(work) == set()
+
+
 def test_plot_refuses_an_unknown_method(work):
     refused(cosim("plot", REPO / "data", "--method", "fastest", cwd=work), "--method", "fastest",
             "proposed")
