@@ -301,7 +301,8 @@ def format_summary(s: dict) -> str:
                      f"max {sm['max']:.1f} ms; {s['deadline_misses']} steps over {s['cycle_ms']:.0f} ms")
     if s.get("realtime"):
         late = s["lateness_ms"]
-        lines.append(f"  realtime {s['deadline_misses']} deadline misses ({s['fallback_sources']}), "
+        sources = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in s["fallback_sources"].items())
+        lines.append(f"  realtime {s['deadline_misses']} deadline misses (fallbacks: {sources or 'none'}), "
                      f"min slack {s['slack_ms']['min']:.1f} ms"
                      + (f", planner late by median {late['median']:.1f} ms, max {late['max']:.1f} ms"
                         if late["median"] is not None else ""))

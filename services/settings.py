@@ -42,6 +42,10 @@ BASELINES = METHODS[1:]
 SEED_MAX = 2**63 - 1
 
 
+#: ScenarioError keys that stand for the whole file (unreadable, not TOML), not for a key.
+FILE_LEVEL_KEYS = ("<file>", "<syntax>")
+
+
 class ScenarioError(ValueError):
     """A scenario value that is unknown, of the wrong type or out of range.
 
@@ -58,6 +62,8 @@ class ScenarioError(ValueError):
 
     def _text(self) -> str:
         where = f"{self.source}: " if self.source else ""
+        if self.key in FILE_LEVEL_KEYS:   # the file itself, not one of its keys
+            return f"{where}{self.allowed}"
         return f"{where}key '{self.key}' = {self.value!r}: {self.allowed}"
 
     def __reduce__(self):
@@ -594,7 +600,7 @@ def _scalar(tp, value, key: str, meta):
         if not isinstance(value, str):
             raise ScenarioError(key, value, "must be a string" + _choices(meta))
         if meta.get("choices") and value not in meta["choices"]:
-            raise ScenarioError(key, value, "allowed values:" + _choices(meta)[1:])
+            raise ScenarioError(key, value, "must be" + _choices(meta))
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -35,11 +35,11 @@ def test_overrides():
 
 @pytest.mark.parametrize("override, key, words", [
     ("buffer.psi_Mbps=-5", "buffer.psi_Mbps", "out of range"),
-    ("planner.method=fastest", "planner.method", "allowed values"),
+    ("planner.method=fastest", "planner.method", "must be one of 'proposed'"),
     ("planner.horizon=3.5", "planner.horizon", "integer"),
     ("robot.goal=[1, 2, 3]", "robot.goal", "array of 2"),
     ("safety.enabled=1", "safety.enabled", "true or false"),
-    ("channel.kind=measured", "channel.kind", "allowed values"),
+    ("channel.kind=measured", "channel.kind", "must be one of"),
     ("buffer.nonsense=1", "buffer.nonsense", "unknown key"),
     ("robot.goal=[20, 5]", "robot.goal", "inside the workspace"),
     ("obstacles.7.radius_m=1", "obstacles.7.radius_m", "index"),

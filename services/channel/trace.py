@@ -302,7 +302,7 @@ def read_csv_trace(path: str | Path, mode: str) -> Trace:
             los[k] = _flag(path, number, fields[col["los"]])
         if k and not t[k] > t[k - 1]:
             raise TraceError(path, number, f"t_s = {fields[col['t_s']]} does not come after the "
-                                           f"previous sample's {t[k - 1]!r} (line "
+                                           f"previous sample's {float(t[k - 1]):g} (line "
                                            f"{rows[k - 1][0]}): time must increase strictly")
     return SeriesTrace(str(path), value_col, t, v, los)
 
