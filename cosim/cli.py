@@ -346,11 +346,14 @@ def cmd_compare(args) -> int:
         "scenario": name, "scenario_file": str(args.scenario), "seeds": seeds,
         "random_scenarios": args.random_scenarios,
         "methods": list(args.methods), "overrides": [list(o) for o in overrides]})
-    derived = sum(1 for r in results if r.get("derived_from"))
+    derived = sum(1 for r in results if r.get("derived_from") and not r.get("reused"))
     if derived:
         print(f"{derived} clip runs written from their report twins, which never met the power "
               "limit (the same messages; --run-every-policy runs them)")
-    print(f"wrote {csv_path} and {json_path} (runs in {out / 'runs'})")
+    reused = sum(1 for r in results if r.get("reused"))
+    failed = sum(1 for r in results if r.get("status") != "ok")
+    print(f"{len(results)} runs ({reused} reused from an earlier compare, {failed} failed); "
+          f"wrote {csv_path}, {json_path} and {out / 'compare.md'} (runs in {out / 'runs'})")
     return EXIT_RUN_FAILED if agg["failed"] else EXIT_OK
 
 

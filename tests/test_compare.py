@@ -170,6 +170,8 @@ def test_two_seed_compare_end_to_end(short_scenario_file, tmp_path, no_leftover_
         assert (twin["method"], twin["power_policy"], twin["seed"]) == (r["method"], "report", r["seed"])
         assert float(r["total_energy_J"]) == float(twin["total_energy_J"])
     assert f"{len(derived)} clip runs written from their report twins" in proc.stdout
+    assert "8 runs (0 reused from an earlier compare, 0 failed)" in proc.stdout
+    assert "compare.md" in proc.stdout.splitlines()[-1]
     # stderr is a pipe: plain progress lines, no bar redrawn in place
     assert re.search(r"^compare short: 8/8 runs done \(0 failed\)", proc.stderr, re.M), proc.stderr
     assert "\r" not in proc.stderr
