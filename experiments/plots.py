@@ -21,7 +21,8 @@ by scenario name and seed, and the figures go to ``DIR/figures/``:
     Transmit power (log scale, P_max drawn; zero power drawn at a floor, said in the
     legend), rate (commanded, sent, R^P_max), buffer length (0 and L_max drawn) and LOS
     status over time, all variants on one time axis; each variant's NLOS stretches shaded
-    in its colour on every panel.
+    in its colour on every panel. Runs of both power policies (a compare): one figure per
+    policy, ``..._seed<S>_report.png`` and ``..._seed<S>_clip.png``.
 ``fig4_psi_<scenario>_<method>_seed<S>.png`` (paper Fig. 4), only when the runs of one
     method differ in ``buffer.psi_Mbps``: that method's trajectories for every psi on the
     same snapshot panels, over the CNR map of each snapshot time, legend by psi.
@@ -598,12 +599,23 @@ def nlos_spans(run: RunTrace) -> list[tuple[float, float]]:
     return spans
 
 
-def figure_timeseries(group: Group, out: Path) -> Path:
-    fig = draw_timeseries(group)
-    path = out / f"fig3_timeseries_{_slug(group.name)}_seed{group.seed}.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+def figure_timeseries(group: Group, out: Path) -> list[Path]:
+    """Fig. 3 of the group, one figure per power policy when its runs have both (a compare:
+    twelve runs on one time axis were unreadable); the file names then end in the policy."""
+    policies = sorted({r.scenario.channel.power_policy for r in group.runs})
+    parts = [(group, "")] if len(policies) == 1 else [
+        # Copies: a Group labels and colours its runs, and the group's other figures keep theirs.
+        (Group(group.name, group.seed, [dataclasses.replace(r) for r in group.runs
+                                        if r.scenario.channel.power_policy == policy]), f"_{policy}")
+        for policy in policies]
+    written = []
+    for part, suffix in parts:
+        fig = draw_timeseries(part)
+        path = out / f"fig3_timeseries_{_slug(group.name)}_seed{group.seed}{suffix}.png"
+        fig.savefig(path, dpi=DPI)
+        plt.close(fig)
+        written.append(path)
+    return written
 
 
 #: With runs of very different lengths, the time after the fastest run's end gets at most
@@ -637,7 +649,9 @@ def draw_timeseries(group: Group):
                            gid=f"nlos:{run.label}")
     # Coinciding lines (the fixed-rate baselines hold the same buffer, share LOS steps):
     # earlier runs are drawn wider and below, so every run stays visible as a stripe.
-    widths = [1.4 + 0.9 * (n - 1 - k) for k in range(n)]
+    # (At most ~5 px wider in all, however many runs: wider bands hide the steps.)
+    widen = min(0.9, 3.6 / max(n - 1, 1))
+    widths = [1.4 + widen * (n - 1 - k) for k in range(n)]
     # LOS: 1/0 per step; runs also offset slightly.
     offsets = (np.arange(n) - (n - 1) / 2) * (0.05 if n > 1 else 0.0)
     for k, (run, width, off) in enumerate(zip(runs, widths, offsets)):
@@ -650,12 +664,13 @@ def draw_timeseries(group: Group):
                   **{**style, "linestyle": "-"})
         ax_r.step(run.t_s, run.rate_sent_Mbps, where="post", label=f"{run.label}: sent",
                   **{**style, "linestyle": "-"}, gid=f"sent:{run.label}")
-        ax_r.step(run.t_s, run.rate_cmd_Mbps, where="post", label=f"{run.label}: commanded",
+        # In the run's colour too, but in the legend once for all runs (styles below).
+        ax_r.step(run.t_s, run.rate_cmd_Mbps, where="post", label="_commanded",
                   color=run.colour, linestyle="--", linewidth=1.2, zorder=20 + k,
                   gid=f"cmd:{run.label}")
-        ax_r.step(run.t_s, run.rate_max_power_Mbps, where="post",
-                  label=f"{run.label}: R^P_max (the most P_max can send)", color=run.colour,
-                  linestyle=":", linewidth=1.2, zorder=20 + k, gid=f"rmax:{run.label}")
+        ax_r.step(run.t_s, run.rate_max_power_Mbps, where="post", label="_rmax",
+                  color=run.colour, linestyle=":", linewidth=1.2, zorder=20 + k,
+                  gid=f"rmax:{run.label}")
         ax_b.plot(run.t_s, run.buffer_Mb, label=run.label, **style)
         ax_l.step(run.t_s, run.los + off, where="post", label=run.label, **style)
     p_max = sorted({r.scenario.channel.p_max_W for r in runs})
@@ -675,7 +690,13 @@ def draw_timeseries(group: Group):
     ax_r.set_ylabel("rate (Mbps)")
     ax_r.set_title("rate (channel/tx): commanded (dashed), sent (solid), R^P_max at the realised "
                    "CNR (dotted; above the top in LOS); shaded: each run's NLOS steps", fontsize=10)
-    ax_r.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    styles = [Line2D([], [], color="#333333", linestyle="--", linewidth=1.2,
+                     label="commanded (each run's colour)"),
+              Line2D([], [], color="#333333", linestyle=":", linewidth=1.2,
+                     label="R^P_max: the most P_max can send")]
+    handles, _labels = ax_r.get_legend_handles_labels()
+    ax_r.legend(handles=handles + styles, fontsize=7.5, loc="upper left",
+                bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax_r.grid(True, alpha=0.3)
     for value in sorted({r.scenario.buffer.max_Mb for r in runs}):
         ax_b.axhline(value, color="red", linestyle="--", linewidth=1.3,
@@ -835,7 +856,7 @@ def plot_directory(directory: Path, *, all_seeds: bool = False, method: str = "p
     written += [f for path in retreats for f in figure_retreat(path, out)]
     for g in groups:
         written.append(figure_snapshots(g, out, times_s))
-        written.append(figure_timeseries(g, out))
+        written.extend(figure_timeseries(g, out))
         psi = figure_psi(g, out, method, times_s)
         if psi is not None:
             written.append(psi)

@@ -400,3 +400,30 @@ def test_fig3_keeps_the_fast_runs_wide_beside_a_slow_one(traces):
     plt.close(fig)
     # Runs of similar length keep a linear axis.
     assert plots.time_axis_knee([r for r in group.runs if r is not runs[1]] or group.runs[:1]) is None
+
+
+def test_fig3_of_a_compare_is_one_figure_per_power_policy(traces, tmp_path):
+    """Runs of both power policies (a compare) get one Fig. 3 each: twelve runs on one time
+    axis were unreadable. Each figure holds its policy's runs, and the group keeps its own
+    labels for the other figures."""
+    import dataclasses
+    runs = [plots.load_run(t) for t in plots.find_traces(traces / "compare")]
+    clipped = [dataclasses.replace(r, directory=r.directory.with_name(r.directory.name + "-clip"),
+                                   scenario=r.scenario.replace(channel=dataclasses.replace(
+                                       r.scenario.channel, power_policy="clip")))
+               for r in runs]
+    group = plots.group_runs(runs + clipped)[0]
+    labels_before = [r.label for r in group.runs]
+    written = plots.figure_timeseries(group, tmp_path)
+    assert [p.name for p in written] == ["fig3_timeseries_scenario1_seed1_clip.png",
+                                         "fig3_timeseries_scenario1_seed1_report.png"]
+    assert [r.label for r in group.runs] == labels_before
+    for policy in ("clip", "report"):
+        part = plots.Group(group.name, group.seed, [
+            dataclasses.replace(r) for r in group.runs if r.scenario.channel.power_policy == policy])
+        fig = plots.draw_timeseries(part)
+        legend = [t.get_text() for t in fig.axes[1].get_legend().get_texts()]
+        # One entry per run (its sent rate) and the two line styles, whatever the run count.
+        assert len(legend) == len(runs) + 2 and all("power_policy" not in t for t in legend)
+        assert f"'{policy}' policy" in fig.axes[0].get_title()
+        plt.close(fig)
