@@ -59,8 +59,11 @@ ends the run as "died"; a step whose messages do not all arrive within
 that still owes a message (a frozen process keeps its token until the link's lease expires:
 it is reported as the timeout it is). Either way the error names the service and the step
 (exit code 1) and the orchestrator publishes `{p.FAULT}`. A service leaves on the
-orchestrator's shutdown, when the orchestrator's process or its last token is gone, or
-when a started run stays silent for `2 step_timeout_s + 5` s (a frozen orchestrator).
+orchestrator's shutdown, when the orchestrator's process is gone (a service it started), or
+when a started run stays silent for `2 step_timeout_s + 5` s (a frozen orchestrator), or
+for `step_timeout_s + 5` s once the orchestrator's token was withdrawn and a liveliness
+query finds none (a stranger churning tokens made that query answer "none" while the
+orchestrator was there, so a withdrawn token never ends a run that is still ticking).
 
 ## Authenticity
 Any local process can connect to a loopback port and publish on a run's keys, so every
@@ -75,7 +78,7 @@ topics, whose payload is longer than the topic's largest valid message, or whose
 missing or wrong; the drops are counted with the rejections. This covers the control keys
 (shutdown, deadline, fault, config) and readiness (`<service>/ready`) too; liveliness tokens
 cannot carry a tag, so a withdrawn token is only a hint that is checked (the process, or a
-liveliness query). The run's own processes trust each other: the tag says "from this run",
+liveliness query) and at most shortens the silence a service waits for. The run's own processes trust each other: the tag says "from this run",
 not which of its processes sent it.
 
 ## One step k

@@ -367,6 +367,11 @@ def _serve_loop(session, name, run_id, inbox, scheduler, publish, silence_s, par
     """Until the run ends: take each admitted sample, let the scheduler fire what is ready,
     publish its outputs."""
     last_input: float | None = None   # when the last accepted input arrived (run started)
+    # A withdrawn orchestrator token is a hint, never proof: a stranger churning tokens on
+    # the key made the router answer "no orchestrator" while it was there (measured: 12 of
+    # 12 runs lost a service). So it only shortens the silence that ends the run, to one
+    # step timeout and a margin: a live orchestrator is never silent that long.
+    silence_now = silence_s
     while True:
         try:
             topic, payload = inbox.queue.get(timeout=0.5)
@@ -377,18 +382,19 @@ def _serve_loop(session, name, run_id, inbox, scheduler, publish, silence_s, par
                 return
             # A frozen (SIGSTOP) or cut-off orchestrator keeps its token and its pid:
             # a run that has started and then stays silent this long is over.
-            if last_input is not None and time.monotonic() - last_input > silence_s:
-                print(f"{name}: no input for {silence_s:g} s (the orchestrator is frozen or "
-                      "unreachable); leaving", file=sys.stderr)
+            if last_input is not None and time.monotonic() - last_input > silence_now:
+                why = ("the orchestrator is frozen or unreachable" if silence_now == silence_s
+                       else "and the orchestrator's liveliness token was withdrawn")
+                print(f"{name}: no input for {silence_now:g} s ({why}); leaving", file=sys.stderr)
                 return
             continue
         if topic == TOKEN_GONE:
             inbox.handled(TOKEN_GONE)
             if orchestrator_present(session, run_id):
                 scheduler.reject("alive/orchestrator", "a token withdrawn; the orchestrator's is there")
-                continue
-            print(f"{name}: the orchestrator's liveliness token is gone; leaving", file=sys.stderr)
-            return
+            else:
+                silence_now = min(silence_s, (silence_s + 5.0) / 2.0)
+            continue
         if topic == _STOP:
             return
         if topic == p.SHUTDOWN:

@@ -362,6 +362,35 @@ def test_fake_liveliness_tokens_neither_start_nor_end_the_run(clean, tmp_path, n
     assert any(refused.get(f"alive/{name}", 0) for name in p.SERVICES), refused
 
 
+def _token_churn(endpoint, stop, sent, _clean, _run):
+    """Three sessions declaring and withdrawing, as fast as they can, a wildcard token over
+    every service's key and one on the orchestrator's: the router then now and then
+    answered a liveliness query with no orchestrator while it was there, and a service
+    that believed it left mid-run (measured: 12 of 12 runs)."""
+    def churn():
+        session = _session(endpoint)
+        try:
+            while not stop.is_set():
+                tokens = [session.liveliness().declare_token(f"cosim/{RUN_ID}/alive/{name}")
+                          for name in ("*", "orchestrator")]
+                for token in tokens:
+                    token.undeclare()
+                sent.append(len(tokens))
+        finally:
+            _close(session)
+    threads = [threading.Thread(target=churn) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+
+
+def test_churned_liveliness_tokens_do_not_end_a_run_that_is_ticking(clean, tmp_path,
+                                                                   no_leftover_processes):
+    attacked, sent, rss = _attacked(clean, tmp_path, _token_churn)
+    _assert_unchanged(clean, attacked, sent, rss)
+
+
 def _rogue_config(endpoint, stop, sent, clean, _run):
     """A queryable on the run's config key that answers with another scenario (people
     elsewhere, another seed), untagged and with a made-up tag."""
