@@ -65,8 +65,22 @@ for `step_timeout_s + 5` s once the orchestrator's token was withdrawn and a liv
 query finds none (a stranger churning tokens made that query answer "none" while the
 orchestrator was there, so a withdrawn token never ends a run that is still ticking).
 
+## Who may open a session
+On loopback (the default) the run's router, and a batch's pool router, admits only Zenoh
+sessions that log in (Zenoh's user-password authentication) as `{p.TRANSPORT_USER}` with a
+password derived from the secret below (`transport_password`: a keyed BLAKE2b of a fixed
+label, so it gives nothing of the secret away; a pool's router uses the pool's own secret,
+handed to its services as the first line on their stdin). A stranger on the port cannot
+open a session at all, so it can send nothing, declare no token, subscriber or queryable,
+and cannot flood the router: a flood of small messages from a session that could connect
+made a service miss its tick (measured: 7 of 7 runs failed), and subscribers that stop
+reading made the router's close time out. Not covered: TCP connections that never finish
+Zenoh's handshake still take handshake slots (a stranger holding over 100 of them delays
+or stops the services' connections); with `--zenoh-config` (deploy/) the configuration
+decides who connects (mutual TLS).
+
 ## Authenticity
-Any local process can connect to a loopback port and publish on a run's keys, so every
+Any session on the run's router could publish on a run's keys, so every
 message of a run carries, as its Zenoh attachment, a {p.TAG_BYTES}-byte tag: keyed BLAKE2b
 with the run's secret over the key (length-prefixed) and the payload (which holds the
 step). Only the run's own processes hold the secret: the orchestrator hands it to the

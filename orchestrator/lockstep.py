@@ -52,7 +52,8 @@ from orchestrator.recorder import Recorder
 from orchestrator.offline_targets import with_offline_targets
 from services import dataflow, threads
 from services import protocol as p
-from services.runtime import Inbox, read_secret, write_secret_file, zenoh_config
+from services.runtime import (Inbox, close_session, open_router, read_secret, write_secret_file,
+                              zenoh_config)
 from services.settings import Scenario
 
 if TYPE_CHECKING:
@@ -439,7 +440,7 @@ class Lockstep:
             finally:   # a failed write must not leave the session (and this process) hanging
                 self._undeclare()
                 if session is not None and self.pool is None:
-                    session.close()
+                    close_session(session)
                 if self.live is not None:
                     self.live.close()
         summary = builder.summary()
@@ -478,8 +479,13 @@ class Lockstep:
         (self.out_dir / "fault.json").write_text(json.dumps(record, indent=2) + "\n")
 
     def _open_router(self, listen: list[str]) -> zenoh.Session:
+        """The run's router: on loopback it admits only sessions logged in with the run's
+        transport password (derived from its secret, which only the run's processes hold);
+        with a configuration file (TLS and an ACL, deploy/) the file decides."""
         try:
-            return zenoh.open(zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
+            if self.zenoh_config_file:
+                return zenoh.open(zenoh_config("router", listen=listen, config_file=self.zenoh_config_file))
+            return open_router(listen, self.secret)
         except zenoh.ZError as exc:   # e.g. the port was taken since the CLI checked it
             reason = str(exc).split(" at /", 1)[0]   # without the Rust source location
             raise RunError(f"cannot open the run's Zenoh router on {', '.join(listen)}: {reason}",
@@ -522,7 +528,10 @@ class Lockstep:
         loop checks it (_token_gone)."""
         if sample.kind != zenoh.SampleKind.DELETE:
             return
-        name = p.service_of_liveliness(self.run_id, str(sample.key_expr))
+        try:
+            name = p.service_of_liveliness(self.run_id, str(sample.key_expr))
+        except p.ProtocolError:   # a stranger's wildcard token (cosim/**): not one of ours
+            return
         if name in p.SERVICES:
             with self._tokens_lock:
                 self._tokens_gone.add(name)

@@ -5,7 +5,8 @@ imports (CasADi, Clarabel, scipy, Zenoh), four Zenoh sessions and the orchestrat
 router session: about 1 s of a 3-13 s run on this machine (benchmarks/NOTES.md "Service
 pool"). A batch (``cosim compare``, ``cosim sweep``, a Dask worker) runs many runs in a row
 in one worker, so it keeps one ``ServicePool``: the router session and the four service
-processes (``python -m services.NAME --pool``) stay up, and each run is *assigned* to them
+processes (``python -m services.NAME --pool``) stay up (their sessions log in to the router
+with the pool's own secret, their first line on stdin), and each run is *assigned* to them
 by one line on each service's stdin with the run's id, its secret and its log file
 (services/runtime.py, ``serve_pool``). A service then fetches the run's scenario, builds
 fresh components for it and serves it exactly as a process-per-run service does, so a
@@ -34,11 +35,10 @@ import sys
 import time
 from pathlib import Path
 
-import zenoh
 
 from services import protocol as p
 from services import threads
-from services.runtime import zenoh_config
+from services.runtime import close_session, open_router
 
 
 class ServicePool:
@@ -56,6 +56,9 @@ class ServicePool:
 
     def __init__(self, port: int | None = None, max_runs: int = MAX_RUNS):
         self.max_runs = max_runs
+        # The pool's own secret: its router admits only sessions logged in with it (the
+        # services get it on stdin); each run's messages are tagged with the run's secret.
+        self.secret = p.new_secret()
         self._open_session(port)
         self.procs: dict[str, subprocess.Popen] = {}
         self.runs = 0          # runs assigned to the current processes
@@ -65,14 +68,14 @@ class ServicePool:
     def _open_session(self, port: int | None = None) -> None:
         from orchestrator.lockstep import free_port
         self.endpoint = f"tcp/127.0.0.1:{port or free_port()}"
-        self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+        self.session = open_router([self.endpoint], self.secret)
 
     def begin_run(self) -> None:
         """Before a run reads ``session`` and ``endpoint``: after ``max_runs`` runs, start
         over with a new session (on a new port) and new processes (module docstring)."""
         if self.runs >= self.max_runs:
             self.discard()
-            self.session.close()
+            close_session(self.session)
             self._open_session()
             self.runs = 0
 
@@ -93,6 +96,11 @@ class ServicePool:
                     [sys.executable, "-m", f"services.{name}", "--pool", "--endpoint",
                      self.endpoint, "--parent-pid", str(os.getpid())],
                     stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=env, text=True)
+            try:   # first the pool's secret: the session's login (services/runtime.py serve_pool)
+                self.procs[name].stdin.write(p.secret_text(self.secret))
+                self.procs[name].stdin.flush()
+            except (BrokenPipeError, OSError):
+                pass   # the process is gone: the run's readiness wait names it
         self.runs = 0
         self.generations += 1
 
@@ -147,7 +155,7 @@ class ServicePool:
             except subprocess.TimeoutExpired:
                 pass
         self.discard()
-        self.session.close()
+        close_session(self.session)
 
 
 def _close_stdin(proc: subprocess.Popen) -> None:

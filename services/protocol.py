@@ -522,6 +522,19 @@ def new_secret() -> bytes:
     return secrets.token_bytes(SECRET_BYTES)
 
 
+#: The user name of the Zenoh sessions of a run (or a pool): the router admits a session
+#: only with this user and the password derived from the secret (transport_password).
+TRANSPORT_USER = "cosim"
+
+
+def transport_password(secret: bytes) -> str:
+    """The Zenoh user-password credential of a session: a keyed BLAKE2b of a fixed label,
+    so it reveals nothing of the secret that tags the messages. Without it a stranger on
+    the loopback port cannot open a session at all (no puts, tokens, subscribers or
+    queries), which is what keeps floods and stuck subscribers off the run's router."""
+    return hashlib.blake2b(b"cosim zenoh usrpwd", key=secret, digest_size=24).hexdigest()
+
+
 def secret_text(secret: bytes) -> str:
     """How a secret travels through a pipe or a file: hex, one line."""
     return secret.hex() + "\n"

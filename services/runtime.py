@@ -46,7 +46,8 @@ TOKEN_GONE = "__token_gone__"   # an orchestrator token was withdrawn: check whe
 
 
 def zenoh_config(mode: str, listen: list[str] | None = None,
-                 connect: list[str] | None = None, config_file: str | None = None) -> zenoh.Config:
+                 connect: list[str] | None = None, config_file: str | None = None,
+                 password: str | None = None, users_file: str | None = None) -> zenoh.Config:
     """The session configuration of a participant.
 
     Default (no file): loopback only, no multicast scouting, no ~500 ms scouting wait, and
@@ -55,6 +56,8 @@ def zenoh_config(mode: str, listen: list[str] | None = None,
     With ``config_file`` (a Zenoh JSON5 configuration, e.g. deploy/*.json5 for several
     hosts with TLS and an ACL) the file is the base, and only the mode and the endpoints
     given here are set on top of it; an empty ``listen``/``connect`` keeps the file's.
+    ``password``: a client logs in as p.TRANSPORT_USER with it; ``users_file``: a router
+    admits only the users of that Zenoh usrpwd dictionary (open_router writes it).
     """
     if config_file:
         config = zenoh.Config.from_file(config_file)
@@ -71,7 +74,41 @@ def zenoh_config(mode: str, listen: list[str] | None = None,
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/delay", "0")
     config.insert_json5("transport/link/rx/max_message_size", str(p.MAX_MESSAGE_BYTES))
+    if password is not None:
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(p.TRANSPORT_USER))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if users_file is not None:
+        config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
     return config
+
+
+def open_router(listen: list[str], secret: bytes) -> zenoh.Session:
+    """The router session of a run or a pool on ``listen``, admitting only sessions that
+    log in with transport_password(secret). Zenoh reads its user dictionary from a file
+    when the session opens: it is written into a private directory (mode 700, the file
+    600) and removed again at once."""
+    import shutil
+    import tempfile
+    folder = tempfile.mkdtemp(prefix="cosim-users-")   # mode 700
+    try:
+        users = Path(folder) / "users.txt"
+        users.touch(mode=0o600)
+        users.write_text(f"{p.TRANSPORT_USER}:{p.transport_password(secret)}\n")
+        return zenoh.open(zenoh_config("router", listen=listen, users_file=str(users)))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def close_session(session: zenoh.Session) -> None:
+    """Close a session without raising: a stranger's sessions that stop reading (stuck
+    subscribers) made Zenoh's close time out ("close operation timed out!") after the run
+    had finished and its trace was closed, and that error ended `cosim run` with a
+    traceback and no summary. The session is gone with the process either way."""
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        print(f"cosim: the Zenoh session did not close cleanly ({str(exc).split(' at /', 1)[0]})",
+              file=sys.stderr)
 
 
 def liveness_timeout_s(scenario: Scenario) -> float:
@@ -93,7 +130,8 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tu
         # Every queryable on the key is asked, and every reply kept (no consolidation): a
         # stranger's queryable cannot shadow the orchestrator's, and each of its replies
         # is counted.
-        genuine = None
+        # The first genuine reply ends the wait: a stranger's queryable that never answers
+        # kept the query open for its whole second (measured: every pooled run 1 s late).
         for reply in session.get(config_key, timeout=1.0, target=zenoh.QueryTarget.ALL,
                                  consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
@@ -105,9 +143,7 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tu
             except p.ProtocolError:
                 refused += 1
                 continue
-            genuine = genuine or payload
-        if genuine is not None:
-            return Scenario.from_dict(msgpack.unpackb(genuine, raw=False)), refused
+            return Scenario.from_dict(msgpack.unpackb(payload, raw=False)), refused
         time.sleep(0.05)
     raise TimeoutError(f"no scenario from the orchestrator on {config_key} within "
                        f"{timeout_s:.0f} s" + (f" ({refused} unauthenticated replies refused: is "
@@ -250,13 +286,15 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
     """Serve one run, in a session of its own."""
     stop = _Stop()
     stop.install()
+    # With a configuration file (TLS and an ACL, deploy/) the file says how to log in.
     session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
-                                      config_file=config_file))
+                                      config_file=config_file,
+                                      password=None if config_file else p.transport_password(secret)))
     try:
         serve_run(session, name, run_id, secret, startup_timeout_s, stop, parent_pid)
         return 0
     finally:
-        session.close()
+        close_session(session)
 
 
 def serve_pool(name: str, endpoint: str, parent_pid: int | None = None) -> int:
@@ -264,8 +302,10 @@ def serve_pool(name: str, endpoint: str, parent_pid: int | None = None) -> int:
     pool, orchestrator/pool.py): what the process-per-run set-up pays for every run (a
     Python process, its imports, a session) is paid once.
 
-    Each run is assigned by one line on stdin, from the orchestrator that started us (the
-    pipe is the only channel that carries a run's secret):
+    The first line on stdin is the pool's own secret (hex), whose transport_password logs
+    the session in to the pool's router. Each run is then assigned by one line on stdin,
+    from the orchestrator that started us (the pipe is the only channel that carries a
+    run's secret):
     ``{"run_id": ..., "secret": hex, "log": path, "startup_timeout_s": s}``. The process
     writes that run's output (its own and the solvers' C-level prints) to ``log``, builds
     fresh components from the run's scenario and serves it as a process-per-run service
@@ -275,7 +315,13 @@ def serve_pool(name: str, endpoint: str, parent_pid: int | None = None) -> int:
     """
     stop = _Stop()
     stop.install()
-    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    try:
+        pool_secret = p.secret_of_text(sys.stdin.readline(), "the pool's secret on stdin")
+    except p.ProtocolError as exc:
+        print(f"{name}: {exc}; leaving", file=sys.stderr)
+        return 1
+    session = zenoh.open(zenoh_config("client", connect=[endpoint],
+                                      password=p.transport_password(pool_secret)))
     try:
         while not stop.requested:
             line = sys.stdin.readline()
@@ -293,7 +339,7 @@ def serve_pool(name: str, endpoint: str, parent_pid: int | None = None) -> int:
             serve_run(session, name, run_id, secret, wait_s, stop, parent_pid)
         return 0
     finally:
-        session.close()
+        close_session(session)
 
 
 def _redirect_output(path: str) -> None:

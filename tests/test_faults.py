@@ -21,6 +21,16 @@ from services import protocol as p
 from services.runtime import zenoh_config
 
 
+#: endpoint -> the transport password of the run there: the attackers below are given the
+#: run's login (without it they could not open a session: tests/test_hostile_bus.py) and
+#: test what a session without the run's secret can do.
+_LOGINS: dict[str, str] = {}
+
+
+def _attacker_session(endpoint: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config("client", connect=[endpoint], password=_LOGINS[endpoint]))
+
+
 def _non_stats(trace, run_id):
     return [(p.topic_of(run_id, k), t, m) for k, t, m in read_messages(trace)
             if not p.is_stats(p.topic_of(run_id, k))]
@@ -44,8 +54,9 @@ def _clean_and_attacked(path, tmp_path, run_id: str, attack):
             attacker.start()
 
     try:
-        attacked = Lockstep(scenario, "", tmp_path / "attacked", run_id=run_id, port=port,
-                            progress=start).run()
+        run = Lockstep(scenario, "", tmp_path / "attacked", run_id=run_id, port=port, progress=start)
+        _LOGINS[f"tcp/127.0.0.1:{port}"] = p.transport_password(run.secret)
+        attacked = run.run()
     finally:
         stop.set()
         if attacker:
@@ -141,7 +152,7 @@ def test_sigkill_of_any_service_ends_the_run_within_two_cycles(short_scenario_fi
 
 def _flood(endpoint: str, run_id: str, stop: threading.Event, counts: dict):
     """Publish 1,000 malformed or foreign messages on each input key of the run."""
-    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    session = _attacker_session(endpoint)
     try:
         good = p.make(p.TICK, 0, 0.0, {})
         bad_payloads = [
@@ -180,8 +191,10 @@ def test_flood_of_malformed_messages_changes_nothing(short_scenario_file, tmp_pa
             flooder.start()
 
     try:
-        flooded = Lockstep(scenario, "", tmp_path / "flooded", run_id="flood", port=port,
-                           progress=start_flood).run()
+        run = Lockstep(scenario, "", tmp_path / "flooded", run_id="flood", port=port,
+                       progress=start_flood)
+        _LOGINS[f"tcp/127.0.0.1:{port}"] = p.transport_password(run.secret)
+        flooded = run.run()
     finally:
         stop.set()
         if flooder:
@@ -216,7 +229,7 @@ def test_infeasible_planner_and_filter_fall_back_and_are_counted(short_scenario_
 
 def _huge_stats(endpoint: str, run_id: str, stop: threading.Event, sent: list):
     """Well-formed stats with an absurd wall-clock figure, for every step of a short run."""
-    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    session = _attacker_session(endpoint)
     try:
         while not stop.is_set() and len(sent) < 4000:
             for step in range(25):
@@ -292,7 +305,7 @@ def _alive(pid: int) -> bool:
 
 
 def _junk_shutdowns(endpoint: str, run_id: str, stop: threading.Event, sent: list):
-    session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+    session = _attacker_session(endpoint)
     try:
         while not stop.is_set() and len(sent) < 2000:
             for payload in (b"\x00", b"x", msgpack.packb({"reason": 1})):

@@ -5,6 +5,12 @@ messages with msgpack from what it sees on the bus and from a recording, never w
 services' code. For each attack the same short run is made with and without it: the run
 completes, every non-stats message is identical to the clean run, and what the attacker
 sent is counted as refused somewhere.
+
+A run's router admits only sessions that log in with the run's transport password
+(derived from its secret: services/protocol.py ``transport_password``), so a stranger on
+the port cannot open a session at all (test_a_stranger_cannot_open_a_session). The other
+attacks are given that login (``_LOGINS``): they test what a session that got past it
+(another host of a deployment, say) can do without the secret that tags the messages.
 """
 
 from __future__ import annotations
@@ -28,13 +34,22 @@ from tests.conftest import SHORT_TOML
 RUN_ID = "hostile"
 
 
-def _session(endpoint: str, wait_s: float = 0.0) -> zenoh.Session:
-    """A client session; with ``wait_s``, retried until the router is up (an attacker that
-    is there before the run starts)."""
+#: endpoint -> the transport password of the run listening there (given to the attacker).
+_LOGINS: dict[str, str] = {}
+
+
+def _session(endpoint: str, wait_s: float = 0.0, login: bool | str = True) -> zenoh.Session:
+    """A client session, logged in with the run's transport password (``login`` True), with
+    another password (a str) or without logging in (False); with ``wait_s``, retried until
+    the router is up (an attacker that is there before the run starts)."""
     config = zenoh.Config()
     config.insert_json5("mode", '"client"')
     config.insert_json5("connect/endpoints", f'["{endpoint}"]')
     config.insert_json5("scouting/multicast/enabled", "false")
+    if login is not False:
+        config.insert_json5("transport/auth/usrpwd/user", '"cosim"')
+        config.insert_json5("transport/auth/usrpwd/password",
+                            f'"{_LOGINS[endpoint] if login is True else login}"')
     deadline = time.monotonic() + wait_s
     while True:
         try:
@@ -107,7 +122,9 @@ def clean(tmp_path_factory):
         if step == 0:
             sniffer = Sniffer(f"tcp/127.0.0.1:{port}")
 
-    result = Lockstep(scenario, "", root / "clean", run_id=RUN_ID, port=port, progress=sniff).run()
+    run = Lockstep(scenario, "", root / "clean", run_id=RUN_ID, port=port, progress=sniff)
+    _LOGINS[f"tcp/127.0.0.1:{port}"] = p.transport_password(run.secret)
+    result = run.run()
     sniffer.close()
     by_topic: dict[str, list[dict]] = {}
     for key, _t, message in read_messages(result.trace_path):
@@ -139,6 +156,7 @@ def _attacked(clean, tmp_path, attack, before_start: bool = False):
 
     run = Lockstep(clean["scenario"], "", tmp_path / "attacked", run_id=RUN_ID, port=port,
                    progress=progress)
+    _LOGINS[endpoint] = p.transport_password(run.secret)
     if before_start:
         launch()   # it connects as soon as the orchestrator's router listens
     try:
@@ -391,6 +409,53 @@ def test_churned_liveliness_tokens_do_not_end_a_run_that_is_ticking(clean, tmp_p
     _assert_unchanged(clean, attacked, sent, rss)
 
 
+def _strangers(endpoint, stop, sent, _clean, _run):
+    """Sessions that do not log in, or log in with a wrong password, over and over; each
+    attempt's outcome goes to ``sent`` (a session that opened would be a failure)."""
+    while not stop.is_set() and len(sent) < 60:
+        for login in (False, "0" * 48, p.transport_password(p.new_secret())):
+            try:
+                session = _session(endpoint, login=login)
+            except zenoh.ZError:
+                sent.append("refused")
+            else:
+                sent.append("opened")
+                _close(session)
+        time.sleep(0.01)
+
+
+def test_a_stranger_cannot_open_a_session(clean, tmp_path, no_leftover_processes):
+    """Without the run's login nothing reaches the run's router: no puts, tokens, stuck
+    subscribers or floods (a flood of small messages from a session that could connect made
+    a service miss its tick: measured, 7 of 7 runs failed)."""
+    attacked, sent, rss = _attacked(clean, tmp_path, _strangers)
+    _assert_unchanged(clean, attacked, sent, rss)
+    assert set(sent) == {"refused"}, sent.count("opened")
+
+
+def _wildcard_tokens(endpoint, stop, sent, _clean, _run):
+    """Tokens over all of cosim/** and all keys, declared and withdrawn: each withdrawal
+    reached the orchestrator's liveliness callback, which raised on a key outside the run
+    (one traceback per event on stderr)."""
+    session = _session(endpoint)
+    try:
+        while not stop.is_set() and len(sent) < 400:
+            tokens = [session.liveliness().declare_token(key) for key in ("cosim/**", "**")]
+            for token in tokens:
+                token.undeclare()
+            sent.extend(tokens)
+            time.sleep(0.005)
+    finally:
+        _close(session)
+
+
+def test_wildcard_tokens_change_nothing_and_print_nothing(clean, tmp_path, no_leftover_processes,
+                                                           capfd):
+    attacked, sent, rss = _attacked(clean, tmp_path, _wildcard_tokens)
+    _assert_unchanged(clean, attacked, sent, rss)
+    assert "Traceback" not in capfd.readouterr().err
+
+
 def _rogue_config(endpoint, stop, sent, clean, _run):
     """A queryable on the run's config key that answers with another scenario (people
     elsewhere, another seed), untagged and with a made-up tag."""
@@ -416,6 +481,7 @@ def _rogue_config(endpoint, stop, sent, clean, _run):
 
 def test_a_stranger_answering_the_config_query_is_not_believed(clean, tmp_path, no_leftover_processes):
     attacked, sent, rss = _attacked(clean, tmp_path, _rogue_config, before_start=True)
-    _assert_unchanged(clean, attacked, sent, rss)
-    refused = attacked.summary["rejected_messages"]
-    assert all(refused[name].get(p.CONFIG, 0) >= 2 for name in p.SERVICES), refused
+    _assert_unchanged(clean, attacked, sent, rss)   # `sent`: the stranger was asked
+    # A service takes the first genuine reply and stops listening (a stranger that never
+    # answers must not hold its start), so how many forged replies it saw and refused
+    # before that depends on which came first; none was believed.

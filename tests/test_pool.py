@@ -176,3 +176,18 @@ def test_the_pool_starts_over_after_max_runs(short_scenario_file, tmp_path, no_l
     fresh = _run(path, tmp_path / "fresh", "fresh")
     assert deterministic_messages(last.trace_path, "r4") == \
         deterministic_messages(fresh.trace_path, "fresh")
+
+
+def test_the_pools_router_admits_only_sessions_with_its_login(no_leftover_processes):
+    """The pool's router outlives its runs: it admits the pool's own services (logged in
+    with the pool's secret, given on their stdin) and nobody without it."""
+    import zenoh
+
+    from services.runtime import zenoh_config
+    with ServicePool() as pool:
+        for password in (None, p.transport_password(p.new_secret())):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(zenoh_config("client", connect=[pool.endpoint], password=password))
+        session = zenoh.open(zenoh_config("client", connect=[pool.endpoint],
+                                          password=p.transport_password(pool.secret)))
+        session.close()
