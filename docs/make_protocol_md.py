@@ -77,7 +77,9 @@ made a service miss its tick (measured: 7 of 7 runs failed), and subscribers tha
 reading made the router's close time out. Not covered: TCP connections that never finish
 Zenoh's handshake still take handshake slots (a stranger holding over 100 of them delays
 or stops the services' connections); with `--zenoh-config` (deploy/) the configuration
-decides who connects (mutual TLS).
+decides who connects (mutual TLS). Nor a run that reuses an earlier run's id and secret
+file (`--run-id` with services started by hand): the earlier run's recorded messages are
+then valid in the new one, so give each run its own id or a new secret file.
 
 ## Authenticity
 Any session on the run's router could publish on a run's keys, so every
