@@ -127,9 +127,9 @@ def fetch_scenario(session: zenoh.Session, gate: p.Gate, timeout_s: float) -> tu
     deadline = time.monotonic() + timeout_s
     refused = 0
     while time.monotonic() < deadline:
-        # Every queryable on the key is asked, and every reply kept (no consolidation): a
+        # Every queryable on the key is asked, and every reply seen (no consolidation): a
         # stranger's queryable cannot shadow the orchestrator's, and each of its replies
-        # is counted.
+        # that comes before the genuine one is counted.
         # The first genuine reply ends the wait: a stranger's queryable that never answers
         # kept the query open for its whole second (measured: every pooled run 1 s late).
         for reply in session.get(config_key, timeout=1.0, target=zenoh.QueryTarget.ALL,
@@ -287,9 +287,14 @@ def serve(name: str, run_id: str, endpoint: str | None, startup_timeout_s: float
     stop = _Stop()
     stop.install()
     # With a configuration file (TLS and an ACL, deploy/) the file says how to log in.
-    session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
-                                      config_file=config_file,
-                                      password=None if config_file else p.transport_password(secret)))
+    try:
+        session = zenoh.open(zenoh_config("client", connect=[endpoint] if endpoint else None,
+                                          config_file=config_file,
+                                          password=None if config_file else p.transport_password(secret)))
+    except zenoh.ZError as exc:
+        hint = "" if config_file else " (the router admits only the run's login: is this the run's secret?)"
+        raise TimeoutError(f"cannot open a session with the router at {endpoint}{hint}: "
+                           f"{str(exc).split(' at /', 1)[0]}") from None
     try:
         serve_run(session, name, run_id, secret, startup_timeout_s, stop, parent_pid)
         return 0
