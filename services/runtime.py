@@ -488,7 +488,8 @@ def main(name: str, argv: list[str] | None = None) -> int:
     secret.add_argument("--secret-file", metavar="FILE",
                         help="the run's secret (hex, one line; mode 600), as written by "
                              "`cosim run --external-services --secret-file FILE`: every message "
-                             "of the run is authenticated with it")
+                             "of the run is authenticated with it, and on loopback the session "
+                             "logs in to the run's router with a password derived from it")
     secret.add_argument("--secret-stdin", action="store_true",
                         help="read the run's secret from the first line of stdin (how "
                              "`cosim run` starts its services)")
