@@ -12,7 +12,8 @@ Ipopt iterations (ipopt) or HPIPM iterations summed over the SQP steps (sqp_rti)
 the functions are compiled (once per problem, cached; the build is before the loop and is
 not timed). Next to the times: failures (fallback commands), for sqp_rti the steps whose QP
 HPIPM solved only on its retry from a smaller barrier (retry) and those it did not solve, which
-Ipopt solved instead (QP->NLP; both included in the times), mean total energy, collisions,
+Ipopt solved instead (QP->NLP, with energy_nmpc's steps that lowered no merit; both
+included in the times), mean total energy, collisions,
 power violations (steps above P_max), lost data and NLOS transmissions, summed or averaged
 over the seeds, and the ratio of the median to the paper's PANOC times (34 ms at N = 30,
 55 ms at N = 40). The machine's load average is printed: on a shared 2-core VM the
@@ -49,7 +50,8 @@ def run(path: str, mode: str, horizon: int, seed: int, method: str, jit: bool,
             # real-time iteration: steps whose QP needed HPIPM's retry, and steps whose QP
             # failed and were solved by Ipopt instead
             "retries": sum(st == "rti_retry" for st in statuses[1:]),
-            "fallbacks": sum(st.startswith("rti_qp_failed") for st in statuses[1:]),
+            # (or, energy_nmpc, whose step lowered no merit: 'rti_no_descent:ipopt:...')
+            "fallbacks": sum(":ipopt:" in st for st in statuses[1:]),
             "energy": s["total_energy_J"], "collisions": s["collisions"],
             "power_viol": s["power_violations"], "lost": s["lost_Mb"],
             "nlos": s["nlos_tx_steps"], "goal": s["reached_goal"]}

@@ -235,7 +235,7 @@ class PlannerSettings:
                                  "optimum, not a bound; the bound is the summary's energy_floor_J), "
                                  "'energy_nmpc' (beyond the paper: an NMPC whose cost is the "
                                  "energy the summary counts, with a cost-to-go and a time knob "
-                                 "instead of the paper's tracking terms; solver 'ipopt' only)",
+                                 "instead of the paper's tracking terms)",
                      choices=METHODS)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
     input_weights: tuple[float, float, float] = _f(
@@ -318,22 +318,25 @@ class PlannerSettings:
     solver: str = _f("ipopt", "NMPC solver: 'ipopt' (converged interior point, exact Hessian, "
                               "primal-dual warm start) or 'sqp_rti' (real-time iteration: "
                               "rti_iterations Gauss-Newton SQP steps with the QP solver HPIPM "
-                              "per step, after a converged Ipopt first step; a QP that HPIPM "
-                              "does not finish is retried from a smaller barrier, then "
-                              "replaced by a warm Ipopt solve in the same step)",
+                              "per step, after a converged Ipopt first step; for energy_nmpc "
+                              "exact-Hessian steps, convexified, with a line search; a QP that "
+                              "HPIPM does not finish is retried from a smaller barrier, then "
+                              "replaced by a warm Ipopt solve in the same step, as is an "
+                              "energy_nmpc step that lowers no merit)",
                      choices=("ipopt", "sqp_rti"))
     jit: bool = _f(False, "compile the solver's functions to C (gcc), once per problem, cached "
                           "by a hash of the code in $MMWAVE_COSIM_CACHE or "
                           "~/.cache/mmwave-cosim/jit; the first build of a problem takes "
                           "seconds to a minute at construction, never in a step")
-    rti_iterations: int = _f(1, "Gauss-Newton SQP steps per decision in solver = 'sqp_rti' "
+    rti_iterations: int = _f(1, "SQP steps per decision in solver = 'sqp_rti' "
                                 "(at most, with rti_step_tolerance_m > 0)", lo=1, hi=20)
     rti_step_tolerance_m: float = _f(
         0.0, "solver = 'sqp_rti': stop the SQP steps of a decision early once a step moves no "
              "planned position by more than this (an SQP to convergence on HPIPM, with "
              "rti_iterations as its limit); 0 = always rti_iterations steps", lo=0.0, hi=10.0)
     rti_extra_blocking_margin_m: float = _f(
-        0.07, "added to blocking_margin_m in solver = 'sqp_rti': its Gauss-Newton steps track "
+        0.07, "added to blocking_margin_m in solver = 'sqp_rti' (not for energy_nmpc, whose "
+              "exact-Hessian steps did worse with it): its Gauss-Newton steps track "
               "the plan and meet shadow edges at higher rates than a converged solve, which "
               "the wider margin compensates (measured: benchmarks/NOTES.md, 'Real-time "
               "iteration (sqp_rti)'); 0 compares the two solvers on the same model",
@@ -550,11 +553,6 @@ class Scenario:
                                 f"at most {MAX_SPECTRAL_EFFICIENCY:g} bit/s/Hz x channel.bandwidth_MHz "
                                 f"= {MAX_SPECTRAL_EFFICIENCY * self.channel.bandwidth_MHz:g} Mbps "
                                 f"(spectral efficiency; here {efficiency:.3g})")
-        if self.planner.method == "energy_nmpc" and self.planner.solver != "ipopt":
-            raise ScenarioError("planner.solver", self.planner.solver,
-                                "energy_nmpc is solved by 'ipopt' only: its real-time iteration "
-                                "(one Gauss-Newton step per decision) does not yet give usable "
-                                "plans (docs/model.md, 'energy_nmpc')")
         if self.planner.method in BASELINES[:2] + ("best_fixed_rate",) \
                 and self.buffer.psi_Mbps > self.channel.rate_max_Mbps:
             raise ScenarioError("buffer.psi_Mbps", self.buffer.psi_Mbps,

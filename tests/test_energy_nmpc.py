@@ -11,8 +11,7 @@ import pytest
 
 from orchestrator.inprocess import run_inprocess
 from orchestrator.scenario import load_scenario
-from services.planner import nmpc
-from services.settings import ScenarioError
+from services.planner import nmpc, solvers
 from services.world.energy import motion_power_W
 from tests.helpers import SCENARIOS
 
@@ -100,10 +99,43 @@ def test_the_arrival_target_raises_the_price_behind_schedule_and_lowers_it_ahead
     assert (on_time * d / sc.robot.mass_kg) ** (1 / 3) == pytest.approx(d / 12.8)
 
 
-def test_the_real_time_iteration_is_refused():
-    with pytest.raises(ScenarioError, match="ipopt"):
-        load_scenario(SCENARIOS / "scenario2.toml", [("planner.method", "energy_nmpc"),
-                                                    ("planner.solver", "sqp_rti")])
+def test_its_real_time_iteration_is_convexified_exact_hessian_sqp_close_to_the_converged_plan():
+    """solver 'sqp_rti': one exact-Hessian SQP step per decision, every stage block of its
+    Hessian made positive definite, each step lowering the merit function; in Scenario 2 it
+    spends about what the converged (Ipopt) mode spends (docs/model.md, "energy_nmpc")."""
+    sc, planner = _planner(solver="sqp_rti")
+    first, retry = planner._rti_attempts
+    assert isinstance(first, solvers.ConvexifiedSqpStep)
+    obs = _observation(sc)
+    planner.make_step(obs)                                  # step 0: the converged cold solve
+    w, lam_x, lam_g = planner._guess
+    params = planner._parameters(obs)
+    lbx, ubx = planner._variable_bounds(obs)
+    h = first.convexified_hessian(w, params, lam_g)
+    size = planner.layout.n_stage
+    stage_blocks = h[:planner.N * size * size].reshape(planner.N, size, size)
+    assert np.linalg.eigvalsh(stage_blocks).min() >= 0.99 * nmpc._SQP_HESSIAN_MARGIN
+    w_new, *_rest, ok, status, _its = first.solve(w, params, lbx, ubx, planner._lbg,
+                                                  planner._ubg, lam_g=lam_g)
+    merit = lambda x: float(first._merit.call(w=x, p=params, lbg=planner._lbg,  # noqa: E731
+                                              ubg=planner._ubg)["phi"][0])
+    assert ok and status.startswith("step") and merit(w_new) <= merit(w)
+
+    rti = run_inprocess(sc).summary
+    converged = run_inprocess(sc.replace(planner=dataclasses.replace(sc.planner,
+                                                                     solver="ipopt"))).summary
+    assert rti["reached_goal"] and rti["collisions"] == 0 and rti["lost_Mb"] == 0.0
+    assert abs(rti["duration_s"] - 12.8) <= 0.5
+    assert rti["total_energy_J"] <= 1.02 * converged["total_energy_J"]
+
+
+def test_a_step_that_lowers_no_merit_is_not_taken_and_ipopt_solves_that_decision(monkeypatch):
+    sc, planner = _planner(solver="sqp_rti")
+    obs = _observation(sc)
+    planner.make_step(obs)
+    monkeypatch.setattr(solvers.ConvexifiedSqpStep, "STEP_LENGTHS", ())
+    out = planner.make_step(obs)
+    assert out.success and out.status.startswith("rti_no_descent:ipopt:")
 
 
 def _observation(sc, x: float | None = None, t: float = 0.0):

@@ -123,6 +123,12 @@ benchmarks/NOTES.md "Real-time iteration (sqp_rti)")
   'rti_qp_failed:ipopt:...').
   Full steps, no line search; a lower QP iteration limit truncates HPIPM's steps and
   derails the plan.
+  energy_nmpc's cost is not a sum of squares, so its steps use the exact Lagrangian
+  Hessian instead, each stage block made positive definite (eigenvalues to
+  max(|lambda|, 1e-4)), and a backtracking line search on the cost plus 100 x the row
+  violations; a step that lowers that merit at no length is replaced by a warm Ipopt
+  solve (status 'rti_no_descent:ipopt:...'). solvers.ConvexifiedSqpStep; docs/model.md
+  "energy_nmpc".
   The real-time mode predicts shadows with a wider margin (planner.
   rti_extra_blocking_margin_m on top of blocking_margin_m): with the same margin as
   'ipopt' its Gauss-Newton steps, which track the first converged plan, meet the shadows'
@@ -173,6 +179,13 @@ def _problem_key(scenario: Scenario) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
+#: energy_nmpc's real-time iteration (solvers.ConvexifiedSqpStep): the least eigenvalue of
+#: a convexified Hessian block, and the merit function's price of a row violation (the
+#: soft rows are met by their slacks, so what a step violates is mostly the dynamics it
+#: linearised; 100 and 1e4 spend within 1 % of each other, 100 less in 3 of 4 runs:
+#: benchmarks/NOTES.md, "energy_nmpc's real-time iteration").
+_SQP_HESSIAN_MARGIN = 1e-4
+_SQP_MERIT_WEIGHT = 100.0
 _RTI_REGULARISATION = 1e-6   # added to the diagonal of the Gauss-Newton Hessian
 #: A command slower than this reverses (m/s): Ipopt's relaxed bounds give -1e-8.
 REVERSE_BELOW_MPS = -1e-3
@@ -565,27 +578,34 @@ class NmpcPlanner:
         return result["x"], result["lam_x"], result["lam_g"], success, status, iterations
 
     def _rti_solve(self, x0, lam_x0, lam_g0, lbx, ubx, params):
-        """planner.rti_iterations Gauss-Newton SQP steps (HPIPM) from the shifted guess.
+        """planner.rti_iterations SQP steps (HPIPM) from the shifted guess: Gauss-Newton
+        steps, or for energy_nmpc convexified exact-Hessian steps with a line search.
 
         A QP that HPIPM does not finish is retried from a smaller barrier (status
         'rti_retry'); if that fails too, the step is a warm-started Ipopt solve from the
         same guess (status 'rti_qp_failed:ipopt:...'), so the plan stays a converged one.
+        A step that decreases energy_nmpc's merit at no step length is not retried: Ipopt
+        solves that decision (status 'rti_no_descent:ipopt:...').
         """
         w, lam_x, lam_g = x0, lam_x0, lam_g0
         qp_iterations = 0
         status = "rti"
         for _ in range(self.scenario.planner.rti_iterations):
             for attempt, rti in enumerate(self._rti_attempts):
-                w_new, lam_x, lam_g, ok, _qp_status, its = rti.solve(
-                    w, params, lbx, ubx, self._lbg, self._ubg)
+                w_new, lam_x_new, lam_g_new, ok, qp_status, its = rti.solve(
+                    w, params, lbx, ubx, self._lbg, self._ubg, lam_g=lam_g)
                 qp_iterations += max(its, 0)
-                if ok:                       # RtiStep.solve: HPIPM's success and a finite step
+                if ok:                       # HPIPM's success and a finite (descent) step
                     status = "rti_retry" if attempt > 0 else status
+                    lam_x, lam_g = lam_x_new, lam_g_new
                     break
+                if qp_status == "no_descent":
+                    break                   # a smaller barrier gives the same QP step
             if not ok:
                 w, lam_x, lam_g, success, status, iterations = self._nlp_solve(
                     self._solver_warm, x0, lam_x0, lam_g0, lbx, ubx, params)
-                return (w, lam_x, lam_g, success, f"rti_qp_failed:ipopt:{status}",
+                kind = "rti_no_descent" if qp_status == "no_descent" else "rti_qp_failed"
+                return (w, lam_x, lam_g, success, f"{kind}:ipopt:{status}",
                         qp_iterations + iterations)
             w_new = np.clip(w_new, lbx, ubx)
             tolerance = self.scenario.planner.rti_step_tolerance_m
@@ -682,7 +702,7 @@ class NmpcPlanner:
         for name, value in built.items():
             setattr(self, name, value)
         for call in (self._solver_cold, self._solver_warm,
-                     *(attempt.step for attempt in getattr(self, "_rti_attempts", ()))):
+                     *(c for attempt in getattr(self, "_rti_attempts", ()) for c in attempt.calls())):
             call.reset()
 
     def _build_nlp_now(self) -> None:
@@ -725,7 +745,9 @@ class NmpcPlanner:
                                                            ipopt_base))
         self._solver_warm = solvers.BufferedCall(ca.nlpsol("nmpc_warm", "ipopt", nlp_input,
                                                            ipopt_warm))
-        if self.solver_kind == "sqp_rti":
+        if self.solver_kind == "sqp_rti" and self.is_energy:
+            self._rti_attempts = self._convexified_sqp_steps(problem, w, p, jit)
+        elif self.solver_kind == "sqp_rti":
             # Gauss-Newton Hessian: the quadratic cost exactly, delta P_T through its convex
             # outer exp(r_j) (r_j = R_j ln2 / B - gamma_dB,j ln10/10: J' e^r J >= 0), no
             # constraint curvature; plus a small diagonal so HPIPM's Riccati stays regular.
@@ -759,6 +781,34 @@ class NmpcPlanner:
             self._rti_attempts = (solvers.RtiStep(qp_data, hpipm, inf=1e4),
                                   solvers.RtiStep(qp_data, {**hpipm, "mu0": 1e4}, inf=1e4))
 
+
+    def _convexified_sqp_steps(self, problem: "_Problem", w, p, jit: bool):
+        """energy_nmpc's real-time iteration: exact-Hessian SQP steps with the Lagrangian's
+        stage blocks made positive definite and a merit line search
+        (solvers.ConvexifiedSqpStep), and its retry from a smaller barrier."""
+        lam_g = ca.SX.sym("lam_g", self.n_g)
+        H = ca.hessian(problem.cost + ca.dot(lam_g, problem.g), w)[0]
+        n_stage = self.layout.n_stage
+        blocks = [(j * n_stage, (j + 1) * n_stage) for j in range(self.N)]
+        blocks.append((self.N * n_stage, self.n_w))
+        entries = ca.vertcat(*[ca.vec(ca.densify(H[a:b, a:b])) for a, b in blocks])
+        hessian = ca.Function("nmpc_sqp_hessian", [w, p, lam_g], [entries],
+                              ["w", "p", "lam_g"], ["h"])
+        qp_data = ca.Function("nmpc_sqp_data", [w, p], [ca.gradient(problem.cost, w), problem.g,
+                                                       ca.jacobian(problem.g, w)])
+        lbg, ubg = ca.SX.sym("lbg", self.n_g), ca.SX.sym("ubg", self.n_g)
+        violation = ca.sum1(ca.fmax(lbg - problem.g, 0) + ca.fmax(problem.g - ubg, 0))
+        merit = ca.Function("nmpc_sqp_merit", [w, p, lbg, ubg],
+                            [problem.cost + _SQP_MERIT_WEIGHT * violation],
+                            ["w", "p", "lbg", "ubg"], ["phi"])
+        if jit:
+            lib = solvers.compiled_library("nmpc_sqp", [hessian, qp_data, merit])
+            hessian, qp_data, merit = (ca.external(f.name(), lib)
+                                       for f in (hessian, qp_data, merit))
+        hpipm = hpipm_options(self.scenario.planner)
+        step = solvers.ConvexifiedSqpStep(hessian, qp_data, merit, blocks, hpipm, 1e4,
+                                          _SQP_HESSIAN_MARGIN)
+        return step, step.variant(mu0=1e4)
 
     def _problem(self, w, p) -> "_Problem":
         """The NLP of the module docstring in the symbols w (decision) and p (parameters)."""
@@ -969,8 +1019,10 @@ class NmpcPlanner:
 
     def _parameters(self, obs: Observation) -> np.ndarray:
         pl = self.scenario.planner
-        margin = pl.blocking_margin_m + (pl.rti_extra_blocking_margin_m
-                                         if self.solver_kind == "sqp_rti" else 0.0)
+        # The wider shadow margin compensates the Gauss-Newton steps only (energy_nmpc's
+        # exact-Hessian steps did worse with it: benchmarks/NOTES.md).
+        gauss_newton = self.solver_kind == "sqp_rti" and not self.is_energy
+        margin = pl.blocking_margin_m + (pl.rti_extra_blocking_margin_m if gauss_newton else 0.0)
         obstacles = sorted(obs.obstacles, key=lambda o: (
             (o.x_m - obs.pose.x_m) ** 2 + (o.y_m - obs.pose.y_m) ** 2, o.id))
         # The NLP has one slot per scenario obstacle: keep the nearest, fill the rest
