@@ -304,11 +304,16 @@ def cmd_compare(args) -> int:
     if (args.scenario is None) == (args.random_scenarios is None):
         print("cosim compare: give a SCENARIO file or --random-scenarios N (not both)", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.pareto and args.scenario is None:
-        print("cosim compare: --pareto needs a SCENARIO file (the fronts of one scenario)", file=sys.stderr)
+    fronts = "--pareto" if args.pareto else "--matched"
+    if args.pareto and args.matched:
+        print("cosim compare: give --pareto or --matched, not both (--matched is a part of "
+              "--pareto's runs)", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.pareto and "proposed" not in args.methods:
-        print("cosim compare: --pareto needs the proposed method among --methods (its arrival "
+    if (args.pareto or args.matched) and args.scenario is None:
+        print(f"cosim compare: {fronts} needs a SCENARIO file (the fronts of one scenario)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if (args.pareto or args.matched) and "proposed" not in args.methods:
+        print(f"cosim compare: {fronts} needs the proposed method among --methods (its arrival "
               "and delivery are what the fronts are matched at)", file=sys.stderr)
         return EXIT_BAD_INPUT
     seeds = args.seeds or (list(range(1, 21)) if args.scenario else None)
@@ -351,7 +356,7 @@ def cmd_compare(args) -> int:
     if isinstance(results, int):
         return results
     front = None
-    if args.pareto:
+    if args.pareto or args.matched:
         front = _run_front(args, seeds, out, overrides, results, name)
         if isinstance(front, int):
             return front
@@ -364,8 +369,9 @@ def cmd_compare(args) -> int:
         "methods": list(args.methods), "overrides": [list(o) for o in overrides]},
         front=front)
     if front is not None:
-        print(f"wrote {front['csv']} ({len(front['rows'])} runs on the energy-time fronts) and "
-              f"{front['figure']}; the matched-arrival table is in {out / 'compare.md'}")
+        print(f"wrote {front['csv']} ({len(front['rows'])} runs on the energy-time fronts)"
+              f"{' and ' + str(front['figure']) if front['figure'] else ''}; the matched-arrival "
+              f"table is in {out / 'compare.md'}")
     derived = sum(1 for r in results if r.get("derived_from") and not r.get("reused"))
     if derived:
         print(f"{derived} clip runs written from their report twins, which never met the power "
@@ -382,18 +388,20 @@ def _run_front(args, seeds, out: Path, overrides, results, name: str) -> dict | 
     compare's own runs; the front's rows, pareto.csv and its figure."""
     from experiments import pareto, plots
     from orchestrator.scenario import load_scenario
-    specs = pareto.plan(args.scenario, seeds, out, args.methods, results, extra=overrides)
-    front_results = _run_batch("compare --pareto", specs, out,
-                               _Progress(len(specs), f"energy-time fronts {name}"),
+    flag = "--matched" if args.matched else "--pareto"
+    specs = pareto.plan(args.scenario, seeds, out, args.methods, results, extra=overrides,
+                        matched_only=args.matched)
+    front_results = _run_batch(f"compare {flag}", specs, out,
+                               _Progress(len(specs), f"{'matched-arrival runs' if args.matched else 'energy-time fronts'} {name}"),
                                jobs=args.jobs, reuse_services=not args.fresh_processes)
     if isinstance(front_results, int):
         return front_results
     rows = pareto.rows(args.scenario, results, front_results, extra=overrides)
     csv_path = pareto.write_csv(out / "pareto.csv", rows)
-    figure = plots.figure_front(csv_path, out / "figures")
+    figure = None if args.matched else plots.figure_front(csv_path, out / "figures")
     failed = [r for r in front_results if r.get("status") != "ok"]
     if failed:
-        print(f"cosim compare --pareto: {len(failed)} front runs failed (first: "
+        print(f"cosim compare {flag}: {len(failed)} front runs failed (first: "
               f"{failed[0].get('out_dir')}: {str(failed[0].get('error', '')).splitlines()[0]})",
               file=sys.stderr)
     scenario, _ = load_scenario(args.scenario, overrides)
@@ -592,6 +600,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "DIR/pareto.csv, the energy-time front figure DIR/figures/fig9_* and "
                           "a matched-arrival table in compare.md (experiments/pareto.py). About "
                           "40 more runs per seed, the slowest ~50 s of simulated time")
+    cmp.add_argument("--matched", action="store_true",
+                     help="only the runs of --pareto's matched-arrival table (those that can "
+                          "arrive by the proposed run's time: best_fixed_rate capped at it, "
+                          "energy_nmpc and offline_optimum targeting 0.25, 0.5 and 1 s before "
+                          "it, the other NMPC methods at faster reference speeds): the table "
+                          "and DIR/pareto.csv, no front figure; a few runs per seed")
     cmp.add_argument("--out", help="output directory (default runs/compare-<name>)")
     cmp.set_defaults(func=cmd_compare)
 

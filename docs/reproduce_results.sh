@@ -67,6 +67,18 @@ if [ "$wide" = 1 ]; then
             --out "$root/energy-$key"
         $cosim compare scenarios/$key.toml --seeds $front --pareto --methods proposed energy_nmpc \
             --out "$root/energy-pareto-$key"
+        # Against the best fixed-rate plan arriving no later, paired over every seed.
+        $cosim compare scenarios/$key.toml --seeds $compare --matched \
+            --methods proposed best_fixed_rate energy_nmpc --out "$root/energy-matched-$key"
+    done
+    # The same on the random family, one scenario (and its seed k) at a time: the matched
+    # runs need one scenario file each.
+    mkdir -p "$root/energy-matched-random"
+    for k in $(seq 1 20); do
+        [ -f "$root/energy-matched-random/random-$k.toml" ] || \
+            $cosim scenario random --seed $k --out "$root/energy-matched-random/random-$k.toml"
+        $cosim compare "$root/energy-matched-random/random-$k.toml" --seeds $k --matched \
+            --methods proposed best_fixed_rate energy_nmpc --out "$root/energy-matched-random/random-$k"
     done
 fi
 

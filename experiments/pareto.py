@@ -77,9 +77,22 @@ def default_knob(method: str, scenario, proposed_summary: dict | None) -> float:
     raise ValueError(f"no time knob for method {method!r}")
 
 
+#: `--matched`: the arrival targets of energy_nmpc and offline_optimum besides the proposed
+#: run's own, this much earlier (s), so that a run arriving a little after its target
+#: still leaves one that arrives in time.
+MATCHED_LEADS_S = (0.25, 0.5, 1.0)
+
+
 def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[str],
-         compare_results: Sequence[dict], extra: Sequence[tuple[str, object]] = ()) -> list[RunSpec]:
-    """The front's runs beyond the compare's own (module docstring), under 'report'."""
+         compare_results: Sequence[dict], extra: Sequence[tuple[str, object]] = (),
+         matched_only: bool = False) -> list[RunSpec]:
+    """The front's runs beyond the compare's own (module docstring), under 'report'.
+
+    ``matched_only`` (`compare --matched`): only the runs that can be a method's value in the
+    matched-arrival table, i.e. that arrive by the proposed run's time T_p: the NMPC methods'
+    faster reference speeds (none for the proposed method itself), best_fixed_rate's cap at
+    T_p (its search's cheapest plan arriving by then), and arrival targets T_p minus
+    MATCHED_LEADS_S; a fraction of the front's runs, and no front figure."""
     scenario, _ = load_scenario(scenario_path, extra)
     proposed = {r["seed"]: r for r in compare_results if r.get("status") == "ok"
                 and r["method"] == "proposed" and r["power_policy"] == POLICY}
@@ -90,16 +103,22 @@ def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[
         for seed in seeds:
             p = proposed.get(seed)
             if method in NMPC_METHODS:
-                values = [v for v in NMPC_SPEEDS_MPS if not math.isclose(v, default_knob(method, scenario, p))]
+                own = default_knob(method, scenario, p)
+                values = [v for v in NMPC_SPEEDS_MPS if not math.isclose(v, own)
+                          and (not matched_only or (v > own and method != "proposed"))]
             elif method == "best_fixed_rate":
-                values = [v for v in ARRIVALS_S if v < scenario.max_duration_s]
+                values = [] if matched_only else [v for v in ARRIVALS_S if v < scenario.max_duration_s]
                 if p is not None and p["reached_goal"]:
                     values.append(round(p["duration_s"], 6))   # arriving with the proposed run
             else:   # offline_optimum, energy_nmpc: arrival targets
                 if p is None or not p["reached_goal"]:
                     continue   # no delivery target to hold the reference to
-                values = [v for v in ARRIVALS_S if v <= scenario.max_duration_s
-                          and not math.isclose(v, p["duration_s"])]
+                if matched_only:
+                    values = [round(p["duration_s"] - lead, 6) for lead in MATCHED_LEADS_S
+                              if p["duration_s"] - lead > 0]
+                else:
+                    values = [v for v in ARRIVALS_S if v <= scenario.max_duration_s
+                              and not math.isclose(v, p["duration_s"])]
             targets = () if method != "offline_optimum" else (
                 ("planner.offline_final_buffer_Mb", p["final_buffer_Mb"]),
                 ("planner.offline_lost_Mb", p["lost_Mb"]))
@@ -326,7 +345,7 @@ def format_matched_markdown(m: dict, names: dict[str, str] | None = None) -> str
         ci = "" if math.isnan(e["ci_low"]) else f" \u00b1 {e['ci_high'] - e['mean']:.{digits}f}"
         return f"{e['mean']:.{digits}f}{ci}"
 
-    lines = [f"Matched arrival and delivery (the front runs of `--pareto`, 'report'; {len(m['seeds'])} seeds): "
+    lines = [f"Matched arrival and delivery (the knob runs of `--pareto` or `--matched`, 'report'; {len(m['seeds'])} seeds): "
              f"the proposed method arrives at {p['duration_s']['mean']:.1f} s with "
              f"{p['delivered_Mb']['mean']:.0f} Mb delivered and spends {p['total_energy_J']['mean']:.1f} J.",
              "",

@@ -355,3 +355,33 @@ def test_pareto_compare_writes_the_fronts_the_figure_and_the_matched_table(short
                and r["duration_s"] <= proposed["duration_s"] + 1e-9]
     assert energy == pytest.approx(min(in_time)) and energy <= matched_run["total_energy_J"]
     assert "pareto.csv" in proc.stdout
+
+
+def test_matched_plans_only_the_runs_that_can_arrive_by_the_proposed_runs_time(tmp_path):
+    """`compare --matched`: best_fixed_rate capped at the proposed arrival T_p, energy_nmpc
+    and offline_optimum targeting T_p minus the leads, the other NMPC methods only faster,
+    the proposed method no knob run; --pareto's full set is a superset."""
+    from experiments import pareto
+    path = str(SCENARIOS / "scenario2.toml")
+    compare_results = [{"status": "ok", "method": "proposed", "power_policy": "report", "seed": 1,
+                        "reached_goal": True, "duration_s": 12.8, "final_buffer_Mb": 600.0,
+                        "lost_Mb": 0.0}]
+    methods = ["proposed", "motion_baseline", "best_fixed_rate", "energy_nmpc", "offline_optimum"]
+
+    def knobs(specs):
+        return sorted((s.labels["method"], s.labels["knob_value"]) for s in specs)
+
+    matched = knobs(pareto.plan(path, [1], tmp_path, methods, compare_results, matched_only=True))
+    assert matched == sorted([("motion_baseline", 1.0), ("motion_baseline", 1.2),
+                              ("best_fixed_rate", 12.8),
+                              *((m, round(12.8 - lead, 6)) for m in ("energy_nmpc", "offline_optimum")
+                                for lead in pareto.MATCHED_LEADS_S)])
+    full = knobs(pareto.plan(path, [1], tmp_path, methods, compare_results))
+    assert ("best_fixed_rate", 12.8) in full and len(full) > 3 * len(matched) // 2
+
+
+def test_matched_and_pareto_are_refused_together(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "compare",
+                           str(SCENARIOS / "scenario2.toml"), "--pareto", "--matched",
+                           "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "not both" in proc.stderr
