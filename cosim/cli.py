@@ -21,8 +21,9 @@ from pathlib import Path
 from cosim.trace_commands import (add_channel_trace_argument, add_trace_commands,
                                   apply_channel_trace_option)
 from orchestrator.outputs import OutputError, check_output_dir, check_output_file, check_run_outputs
+from services import methods
 from services import protocol as p
-from services.settings import DEFAULT_METHODS, METHODS, ScenarioError
+from services.settings import ScenarioError
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 #: The methods whose planner is the receding-horizon NMPC (cosim retreat re-solves it).
@@ -129,8 +130,9 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
     parser.add_argument("scenario", nargs=None if single_run else "?",
                         help="scenario file (TOML), e.g. scenarios/scenario1.toml")
     if single_run:
-        parser.add_argument("--method", choices=METHODS,
-                            help="override planner.method")
+        parser.add_argument("--method", type=_method,
+                            help="override planner.method: a method of `cosim methods`, or "
+                                 "'package.module:Class'")
         parser.add_argument("--seed", type=int, help="override seed (obstacle noise, fading)")
     else:
         parser.set_defaults(method=None, seed=None)
@@ -148,10 +150,19 @@ def _scenario_args(parser: argparse.ArgumentParser, single_run: bool = True) -> 
 
 
 
+def _method(name: str) -> str:
+    """A --method(s) value: a usable planner method (services/methods.py)."""
+    problem = methods.problem(name)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{name!r}: {problem}")
+    return name
+
+
 def _batch_args(parser: argparse.ArgumentParser, default_methods: list[str]) -> None:
     """The options every batch command (compare, sweep) shares."""
-    parser.add_argument("--methods", nargs="+", default=default_methods, choices=METHODS,
-                        help=f"methods to run (default: {' '.join(default_methods)})")
+    parser.add_argument("--methods", nargs="+", default=default_methods, type=_method,
+                        help=f"methods to run, of `cosim methods` or 'package.module:Class' "
+                             f"(default, by their roles: {' '.join(default_methods)})")
     parser.add_argument("--jobs", type=_positive_int, default=None,
                         help="runs in parallel (default: number of cores)")
     parser.add_argument("--fresh-processes", action="store_true",
@@ -406,8 +417,27 @@ def _run_front(args, seeds, out: Path, overrides, results, name: str) -> dict | 
               file=sys.stderr)
     scenario, _ = load_scenario(args.scenario, overrides)
     return {"rows": rows, "csv": csv_path, "figure": figure,
-            "matched": pareto.matched(rows, [m for m in METHODS if m in args.methods],
+            "matched": pareto.matched(rows, methods.order(args.methods),
                                       pareto.drain_J_per_Mb(scenario))}
+
+
+def cmd_methods(args) -> int:
+    """`cosim methods`: what planner.method / --methods accept, and where each comes from."""
+    registered = methods.methods()
+    if args.json:
+        print(json.dumps([m.as_dict() for m in registered.values()], indent=2))
+        return EXIT_OK
+    width = max(len(n) for n in registered)
+    for name, m in registered.items():
+        where = ("built-in" if m.source == "built-in"
+                 else f"{m.source} {m.package} {m.version}".rstrip())
+        default = " (default compare)" if name in methods.default_compare() else ""
+        print(f"{name:{width}s}  {m.role:9s}  {m.label}: {m.description}  [{where}]{default}")
+        if m.error:
+            print(f"{'':{width}s}  cannot be used: {m.error}")
+    print(f"\nplugins: entry points of the group {methods.ENTRY_POINT_GROUP!r}, or "
+          "planner.method = 'package.module:Class' (docs/extending.md)")
+    return EXIT_OK
 
 
 def cmd_scenario_random(args) -> int:
@@ -588,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--random-scenarios", type=_scenario_count, metavar="N",
                      help="instead of SCENARIO: compare over N scenarios drawn from the random family "
                           "(cosim scenario random --seed 1..N)")
-    _batch_args(cmp, default_methods=list(DEFAULT_METHODS))
+    _batch_args(cmp, default_methods=methods.default_compare())
     cmp.add_argument("--run-every-policy", action="store_true",
                      help="run every clip run (default: a clip run whose report twin never met "
                           "the power limit sends the same rates, so its trace is written from "
@@ -639,7 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("directory", help="a run, compare or sweep directory")
     plot.add_argument("--all-seeds", action="store_true",
                       help="figures for every seed (default: the lowest seed per scenario)")
-    plot.add_argument("--method", default="proposed", choices=METHODS,
+    plot.add_argument("--method", default="proposed", type=_method,
                       help="method of the psi figure (default proposed)")
     plot.add_argument("--out", help="directory for the PNG files (default DIR/figures)")
     plot.add_argument("--times", type=float, nargs="+", metavar="T_S",
@@ -668,6 +698,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="runs in parallel (default: number of cores)")
     rt.add_argument("--out", help="output directory (default runs/retreat)")
     rt.set_defaults(func=cmd_retreat, seed=None)
+
+    mt = sub.add_parser("methods", help="the planner methods: built-in and plugins, with their roles",
+                        description="List every planner method that planner.method and --methods "
+                                    "accept: the built-in ones and those of installed plugins "
+                                    f"(entry points of the group {methods.ENTRY_POINT_GROUP!r}), "
+                                    "with role, label, description and where each comes from. A "
+                                    "default compare runs the roles proposed, baseline and reference.")
+    mt.add_argument("--json", action="store_true", help="as JSON (one object per method)")
+    mt.set_defaults(func=cmd_methods)
 
     scen = sub.add_parser("scenario", help="scenario tools (random families)")
     scen_sub = scen.add_subparsers(dest="scenario_command", required=True)

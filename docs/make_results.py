@@ -354,6 +354,41 @@ def matched_lines(table: list[dict], scenario_file: Path) -> tuple[list[str], di
     return pareto.format_matched_markdown(m, METHOD_NAMES).strip("\n").split("\n"), m
 
 
+def against_fixed_rate(tables: list[tuple[list[dict], Path]]) -> list[str]:
+    """energy_nmpc against the best fixed-rate plan arriving no later than the proposed run
+    (issue 33's target), paired by (scenario, seed), from `compare --matched` tables."""
+    from orchestrator.scenario import load_scenario
+    diffs = {"energy_at_arrival_J": [], "energy_at_delivery_J": []}
+    late, own_e, fixed_e, prop_e = 0, [], [], []
+    for table, scenario_file in tables:
+        sc, _ = load_scenario(scenario_file, [])
+        drain = pareto.drain_J_per_Mb(sc)
+        own = pareto.matched_per_seed(table, "energy_nmpc", drain)
+        fixed = pareto.matched_per_seed(table, "best_fixed_rate", drain)
+        proposed = {r["seed"]: r for r in table if r["method"] == "proposed" and r["default"]}
+        for seed in sorted(set(own) & set(fixed)):
+            if not math.isfinite(own[seed]["energy_at_arrival_J"]):
+                late += 1
+                continue
+            for key in diffs:
+                diffs[key].append(own[seed][key] - fixed[seed][key])
+            own_e.append(own[seed]["energy_at_delivery_J"])
+            fixed_e.append(fixed[seed]["energy_at_delivery_J"])
+            prop_e.append(proposed[seed]["total_energy_J"])
+    at_arrival, at_delivery = est(diffs["energy_at_arrival_J"]), est(diffs["energy_at_delivery_J"])
+    below = sum(1 for d in diffs["energy_at_delivery_J"] if d < 0)
+    verdict = ("met" if at_delivery.ci_high < 0 else
+               "not met: the paired interval is not below 0" if at_delivery.mean < 0 else
+               f"not met, by {f(at_delivery.mean)} J ({f(100.0 * at_delivery.mean / est(fixed_e).mean)} %)")
+    return [f"- Against the best fixed-rate plan arriving no later (`--matched`, {at_delivery.n} "
+            f"paired runs{f'; {late} more where no energy_nmpc run arrived in time' if late else ''}): "
+            f"at the proposed arrival and delivery energy_nmpc spends {mci(own_e)} J, the best "
+            f"fixed-rate plan {mci(fixed_e)} J (the proposed method {mci(prop_e)} J); energy_nmpc "
+            f"minus fixed-rate {interval(at_delivery, unit=' J')} (at the arrival alone "
+            f"{interval(at_arrival, unit=' J')}), below it in {below} of {at_delivery.n}. "
+            f"Target (below, mean over the seeds with a paired interval): {verdict}."]
+
+
 def break_even_text(table: list[dict]) -> str:
     parts = []
     for method in [m for m in METHODS if m != "proposed" and any(r["method"] == m for r in table)]:
@@ -573,14 +608,8 @@ def behaviour_section(s1: dict, s2: dict, psi_runs: list[dict]) -> list[str]:
                 f"{span([len(b.regions) for _, b in mb1], 0)} regions, every NLOS step sent in "
                 f"{sum(all(x.tx_steps == x.steps for x in b.regions) for _, b in mb1)} of {len(mb1)} runs, "
                 f"peak power {span([max((x.max_tx_power_W for x in b.regions), default=0) for _, b in mb1], 1)} W |")
-    pr1 = of(s1, "proposed")
-    regions = [x for _, b in pr1 for x in b.regions]
-    rows.append(f"| S1: the proposed method empties the buffer ahead of each NLOS region and avoids sending there | "
-                f"{len(regions)} regions over {len(pr1)} runs: no sending in "
-                f"{sum(1 for x in regions if x.tx_steps == 0)}, one step in {sum(1 for x in regions if x.tx_steps == 1)}, "
-                f"more in {sum(1 for x in regions if x.tx_steps > 1)}; largest power in a region "
-                f"{f(max((x.max_tx_power_W for x in regions), default=0), 3)} W; buffer at entry "
-                f"{span([x.buffer_at_entry_Mb for x in regions], 0)} Mb |")
+    s1_row, s2_row, *psi_rows = method_behaviour_rows("proposed", s1, s2, psi_runs)
+    rows.append(s1_row)
     cb1 = of(s1, "comm_baseline")
     rows.append(f"| S1: the communication baseline detours around the second and third regions | "
                 f"NLOS steps {span([b.nlos_steps for _, b in cb1], 0)} per run; it leaves the path by "
@@ -591,19 +620,39 @@ def behaviour_section(s1: dict, s2: dict, psi_runs: list[dict]) -> list[str]:
                 f"NLOS steps {span([b.nlos_steps for _, b in cb2], 0)} per run; "
                 f"{span([b.max_lateral_offset_toward_bs_m for _, b in cb2], 2)} m toward the base station, "
                 f"{span([r['duration_s'] for r, _ in cb2])} s, reverses {span([r['reverse_m'] for r, _ in cb2])} m |")
-    pr2 = of(s2, "proposed")
-    rows.append(f"| S2: the proposed method limits its exposure to one NLOS region with a minor detour | "
-                f"{span([len(b.regions) for _, b in pr2], 0)} region(s) per run "
-                f"({span([x.steps for _, b in pr2 for x in b.regions], 0)} steps), "
-                f"{span([b.max_lateral_offset_m for _, b in pr2], 2)} m off the path, sending on "
-                f"{span([b.nlos_tx_steps for _, b in pr2], 0)} NLOS steps per run |")
+    rows.append(s2_row)
     mb2 = of(s2, "motion_baseline")
     rows.append(f"| S2: the motion baseline passes through several NLOS regions | "
                 f"{span([len(b.regions) for _, b in mb2], 0)} regions, {span([b.nlos_tx_steps for _, b in mb2], 0)} "
                 f"NLOS sending steps, peak {span([max((x.max_tx_power_W for x in b.regions), default=0) for _, b in mb2], 0)} W |")
+    return rows + psi_rows
+
+
+def method_behaviour_rows(method: str, s1: dict, s2: dict, psi_runs: list[dict]) -> list[str]:
+    """The paper's claims about the proposed method, measured on ``method``'s traces: S1's
+    draining and not sending in NLOS, S2's exposure and detour, and (where ``psi_runs`` has
+    them) psi = 1000 and 100 Mbps."""
+    def of(data):
+        return [(r, trace_behaviour(r)) for r in sorted(ok_runs(data, method), key=lambda r: r["seed"])]
+    who = "the proposed method" if method == "proposed" else name(method)
+    pr1 = of(s1)
+    regions = [x for _, b in pr1 for x in b.regions]
+    rows = [f"| S1: {who} empties the buffer ahead of each NLOS region and avoids sending there | "
+            f"{len(regions)} regions over {len(pr1)} runs: no sending in "
+            f"{sum(1 for x in regions if x.tx_steps == 0)}, one step in {sum(1 for x in regions if x.tx_steps == 1)}, "
+            f"more in {sum(1 for x in regions if x.tx_steps > 1)}; largest power in a region "
+            f"{f(max((x.max_tx_power_W for x in regions), default=0), 3)} W; buffer at entry "
+            f"{span([x.buffer_at_entry_Mb for x in regions], 0)} Mb |"]
+    pr2 = of(s2)
+    rows.append(f"| S2: {who} limits its exposure to one NLOS region with a minor detour | "
+                f"{span([len(b.regions) for _, b in pr2], 0)} region(s) per run "
+                f"({span([x.steps for _, b in pr2 for x in b.regions], 0)} steps), "
+                f"{span([b.max_lateral_offset_m for _, b in pr2], 2)} m off the path, sending on "
+                f"{span([b.nlos_tx_steps for _, b in pr2], 0)} NLOS steps per run |")
     for psi, claim in ((1000.0, "S2, psi = 1000 Mbps: it detours to avoid NLOS regions entirely"),
                        (100.0, "S2, psi = 100 Mbps: it avoids no NLOS region, without overflow")):
-        mine = [(r, trace_behaviour(r)) for r in psi_runs if float(r["grid"]["buffer.psi_Mbps"]) == psi]
+        mine = [(r, trace_behaviour(r)) for r in psi_runs if float(r["grid"]["buffer.psi_Mbps"]) == psi
+                and r.get("method", method) == method]
         if mine:
             rows.append(f"| {claim} | {span([b.max_lateral_offset_toward_bs_m for _, b in mine], 2)} m toward "
                         f"the base station, {span([b.nlos_steps for _, b in mine], 0)} NLOS steps and "
@@ -836,7 +885,24 @@ def build(root: Path) -> tuple[str, str]:
                              f"and {'below' if own['mean'] < fixed.get('mean', math.inf) else 'above'} the "
                              f"best fixed-rate plan arriving no later ({f(own['mean'])} against "
                              f"{f(fixed.get('mean', math.nan))} J; target: below)."]
+            try:
+                body += ["", *against_fixed_rate([(load_front(root, f"energy-matched-{key}"),
+                                                  Path(f"scenarios/{key}.toml"))])]
+            except Missing as exc:
+                missing.append(f"energy_nmpc against the best fixed rate: {exc}")
             body.append("")
+        random_root = root / "energy-matched-random"
+        tables = [(load_front(root, f"energy-matched-random/{path.stem}"), path)
+                  for path in sorted(random_root.glob("random-*.toml"),
+                                     key=lambda path: int(path.stem.split("-")[1]))
+                  if (random_root / path.stem / "pareto.csv").exists()]
+        if tables:
+            body += [f"**The random family** ({len(tables)} scenarios of "
+                     "`experiments/random_scenario.py`, scenario k at seed k; for each, `cosim "
+                     "compare random-k.toml --seeds k --matched --methods proposed best_fixed_rate "
+                     "energy_nmpc`):", "", *against_fixed_rate(tables), ""]
+        else:
+            missing.append("energy_nmpc on the random family: energy-matched-random")
         return body
     section("energy_nmpc: an NMPC that minimises the energy it is judged by", energy_body)
 

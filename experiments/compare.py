@@ -20,11 +20,10 @@ from typing import Sequence
 
 from experiments import stats
 from experiments.batch import RunSpec
-from services.settings import BASELINES, DEFAULT_METHODS, METHODS
+from services import methods as planner_methods
+from services.settings import DEFAULT_METHODS
 
 POLICIES = ("report", "clip")
-#: Methods whose default run takes its arrival (and delivery) from the proposed run.
-TARGETS_FROM_PROPOSED = ("offline_optimum", "energy_nmpc")
 
 # (summary field, label, unit, power policy it is read under)
 TABLE_ROWS = (
@@ -88,7 +87,8 @@ def plan(scenario_path: str, seeds: Sequence[int], out: Path, methods: Sequence[
                     out_dir=str(run_dir),
                     labels={"method": method, "power_policy": policy, "seed": seed,
                             **({"family": label} if label else {})},
-                    targets_from=str(twin_dir) if method in TARGETS_FROM_PROPOSED else "",
+                    # its default run takes its arrival (and delivery) from the proposed run's
+                    targets_from=str(twin_dir) if planner_methods.method(method).needs_targets else "",
                     policy_twin=str(report_dir) if from_report else ""))
     return specs
 
@@ -110,7 +110,7 @@ def aggregate(results: Sequence[dict], methods: Sequence[str] = DEFAULT_METHODS)
     reductions: dict = {}
     if "proposed" in methods:
         proposed = {(r.get("family", ""), r["seed"]): r for r in by("proposed", "report")}
-        for baseline in (b for b in BASELINES if b in methods):
+        for baseline in (m for m in planner_methods.order(methods) if m != "proposed"):
             base = {(r.get("family", ""), r["seed"]): r for r in by(baseline, "report")}
             pairs = sorted(set(proposed) & set(base))
             red = stats.paired_reductions_percent(
@@ -179,7 +179,7 @@ def write_outputs(out: Path, results: Sequence[dict], agg: dict, meta: dict,
     extra = {"matched": front["matched"]} if front else {}
     json_path.write_text(json.dumps({**meta, **agg, **extra, "runs": list(results)}, indent=2,
                                     default=str) + "\n")
-    markdown = format_markdown(agg, [m for m in METHODS if m in agg["table"]])
+    markdown = format_markdown(agg, planner_methods.order(agg["table"]))
     if front:
         from experiments.pareto import format_matched_markdown
         from experiments.plots import METHOD_NAMES

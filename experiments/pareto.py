@@ -46,7 +46,7 @@ import numpy as np
 from experiments import stats
 from experiments.batch import RunSpec
 from orchestrator.scenario import load_scenario
-from services.settings import METHODS
+from services import methods as planner_methods
 
 NMPC_METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only")
 NMPC_SPEEDS_MPS = (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)
@@ -153,8 +153,8 @@ def rows(scenario_path: str, compare_results: Sequence[dict], front_results: Seq
     for r in front_results:
         if r.get("status") == "ok":
             out.append(_row(r, r["knob_value"], False))
-    return sorted(out, key=lambda row: (METHODS.index(row["method"]) if row["method"] in METHODS
-                                        else len(METHODS), row["method"], row["seed"], row["knob_value"]))
+    return sorted(out, key=lambda row: (planner_methods.rank(row["method"]), row["method"],
+                                        row["seed"], row["knob_value"]))
 
 
 def _row(r: dict, knob_value: float, default: bool) -> dict:
@@ -233,6 +233,25 @@ def drain_J_per_Mb(scenario) -> float:
     return required_power_W(ch.rate_max_Mbps, cnr, ch) / ch.rate_max_Mbps if ch.rate_max_Mbps > 0 else math.inf
 
 
+def matched_per_seed(table: Sequence[dict], method: str, drain_per_Mb: float = 0.0) -> dict[int, dict]:
+    """Per seed with a proposed default run and a run of ``method`` that reached the goal:
+    the method's energy at the proposed run's arrival time (its cheapest run arriving no
+    later; inf if none), what that run delivered, and its energy at matched delivery too
+    (what it delivered less than the proposed run sent at ``drain_per_Mb``)."""
+    proposed = {r["seed"]: r for r in table if r["method"] == "proposed" and r["default"]}
+    out = {}
+    for seed, p in sorted(proposed.items()):
+        mine = [r for r in table if r["method"] == method and r["seed"] == seed and r["reached_goal"]]
+        if not mine:
+            continue
+        then = front_at(mine, "duration_s", p["duration_s"], keys=("total_energy_J", "delivered_Mb"))
+        short = max(p["delivered_Mb"] - then["delivered_Mb"], 0.0)
+        out[seed] = {"energy_at_arrival_J": then["total_energy_J"],
+                     "delivered_at_arrival_Mb": then["delivered_Mb"],
+                     "energy_at_delivery_J": then["total_energy_J"] + short * drain_per_Mb}
+    return out
+
+
 def matched(table: Sequence[dict], methods: Sequence[str], drain_per_Mb: float = 0.0) -> dict:
     """Per method, over the seeds with a proposed default run: the front's energy at the
     proposed run's arrival time (module docstring) and what it has delivered then; the
@@ -243,17 +262,13 @@ def matched(table: Sequence[dict], methods: Sequence[str], drain_per_Mb: float =
     out: dict = {"seeds": sorted(proposed), "methods": {}}
     for method in methods:
         at_time, at_data, delivered, saving = [], [], [], []
-        for seed, p in sorted(proposed.items()):
-            mine = [r for r in table if r["method"] == method and r["seed"] == seed and r["reached_goal"]]
-            if not mine:
-                continue
-            then = front_at(mine, "duration_s", p["duration_s"], keys=("total_energy_J", "delivered_Mb"))
-            short = max(p["delivered_Mb"] - then["delivered_Mb"], 0.0)
-            e_d = then["total_energy_J"] + short * drain_per_Mb
-            at_time.append(then["total_energy_J"])
-            delivered.append(then["delivered_Mb"])
+        for seed, v in sorted(matched_per_seed(table, method, drain_per_Mb).items()):
+            e_d = v["energy_at_delivery_J"]
+            at_time.append(v["energy_at_arrival_J"])
+            delivered.append(v["delivered_at_arrival_Mb"])
             at_data.append(e_d)
-            saving.append(100.0 * (1.0 - p["total_energy_J"] / e_d) if math.isfinite(e_d) else math.nan)
+            saving.append(100.0 * (1.0 - proposed[seed]["total_energy_J"] / e_d)
+                          if math.isfinite(e_d) else math.nan)
         finite = lambda xs: [x for x in xs if math.isfinite(x)]  # noqa: E731
         out["methods"][method] = {
             "energy_at_arrival_J": stats.estimate(finite(at_time)).as_dict(),

@@ -75,19 +75,14 @@ from matplotlib.patches import Circle  # noqa: E402
 from experiments import reductions  # noqa: E402
 from orchestrator import metrics  # noqa: E402
 from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
+from services import methods as planner_methods  # noqa: E402
 from services import protocol as p  # noqa: E402
-from services.settings import METHODS, ChannelSettings, Scenario  # noqa: E402
+from services.settings import ChannelSettings, Scenario  # noqa: E402
 
-METHOD_ORDER = METHODS
-METHOD_NAMES = {"proposed": "proposed", "motion_baseline": "motion baseline",
-                "comm_baseline": "communication baseline", "rate_only": "rate only",
-                "best_fixed_rate": "best fixed rate", "offline_optimum": "clairvoyant reference",
-                "energy_nmpc": "energy NMPC"}
-# Distinct on the viridis map (dark purple .. yellow) and in the line plots.
-METHOD_COLOURS = {"proposed": "#ff7f0e", "motion_baseline": "#00e5ff",
-                  "comm_baseline": "#ff4fd8", "best_fixed_rate": "#a0ff40",
-                  "rate_only": "#ffd700", "offline_optimum": "#c8a2ff",
-                  "energy_nmpc": "#ff3b3b"}
+# Labels and colours of every method, plugins' included (services/methods.py: the built-ins'
+# colours are distinct on the viridis map, dark purple .. yellow, and in the line plots).
+METHOD_NAMES = planner_methods.LABELS
+METHOD_COLOURS = planner_methods.COLOURS
 VARIANT_COLOURS = ("#ff7f0e", "#00e5ff", "#ff4fd8", "#a0ff40", "#ffffff", "#ffd700",
                    "#c8a2ff", "#ff9e9e")
 LINESTYLES = ("-", (0, (5, 2)), (0, (5, 2, 1, 2)), (0, (1.5, 1.5)))
@@ -287,7 +282,7 @@ def label_runs(runs: list[RunTrace]) -> None:
     The label names the method, psi where it varies in the group, and any other setting
     that differs; runs that still look alike get their directory name.
     """
-    runs.sort(key=lambda r: (METHOD_ORDER.index(r.method) if r.method in METHOD_ORDER else 99,
+    runs.sort(key=lambda r: (planner_methods.rank(r.method),
                              r.psi_Mbps, str(r.directory)))
     flat = [_flatten(r.resolved) for r in runs]
     keys = sorted(set().union(*flat))
@@ -757,8 +752,7 @@ def sweep_runs(group: Group, method: str = "proposed") -> tuple[str, list[RunTra
         candidates = [m for m, runs in by_method.items() if len(runs) >= 2]
         if not candidates:
             return method, []
-        method = max(candidates, key=lambda m: (len(by_method[m]), -METHOD_ORDER.index(m)
-                                                if m in METHOD_ORDER else -99))
+        method = max(candidates, key=lambda m: (len(by_method[m]), -planner_methods.rank(m)))
     chosen = by_method[method]
     return method, [chosen[psi] for psi in sorted(chosen)]
 
@@ -878,7 +872,7 @@ def figure_energy_time(name: str, runs: Sequence[RunTrace], out: Path) -> Path:
     policy = "report" if "report" in policies else sorted(policies)[0]
     chosen = [r for r in runs if r.scenario.channel.power_policy == policy]
     fig, ax = plt.subplots(figsize=(8.5, 6.0), layout="constrained")
-    for method in [m for m in METHOD_ORDER if any(r.method == m for r in chosen)]:
+    for method in planner_methods.order(r.method for r in chosen):
         mine = [r for r in chosen if r.method == method]
         t = np.array([r.summary["duration_s"] for r in mine])
         e = np.array([r.summary["total_energy_J"] for r in mine])
@@ -924,7 +918,7 @@ def draw_front(ax, table: Sequence[dict]) -> dict[str, list[dict]]:
     fronts drawn."""
     from experiments import pareto
     drawn = {}
-    for method in [m for m in METHOD_ORDER if any(r["method"] == m for r in table)]:
+    for method in planner_methods.order(r["method"] for r in table):
         front = [g for g in pareto.mean_front(table, method) if g["reached"]]
         if not front:
             continue
@@ -971,7 +965,7 @@ def energy_breakdown(runs: Sequence[RunTrace]) -> dict[str, dict[str, dict]]:
     out: dict[str, dict[str, dict]] = {}
     for policy in ("report", "clip"):
         mine = [r for r in runs if r.scenario.channel.power_policy == policy]
-        for method in [m for m in METHOD_ORDER if any(r.method == m for r in mine)]:
+        for method in planner_methods.order(r.method for r in mine):
             rows = [r.summary for r in mine if r.method == method]
             total = estimate([s["total_energy_J"] for s in rows])
             out.setdefault(policy, {})[method] = {

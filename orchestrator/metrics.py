@@ -44,6 +44,7 @@ from typing import Iterable
 import numpy as np
 
 from orchestrator.floor import best_cnr_linear, energy_floor
+from services import methods
 from services import protocol as p
 from services.channel.model import cnr_dB, path_gain_dB, required_power_W
 from services.settings import Scenario
@@ -229,6 +230,7 @@ class SummaryBuilder:
         return {
             "scenario": sc.name,
             "method": sc.planner.method,
+            "method_source": methods.record(sc.planner.method),
             "seed": sc.seed,
             "power_policy": ch.power_policy,
             "safety_enabled": sc.safety.enabled,

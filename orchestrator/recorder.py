@@ -41,6 +41,7 @@ from orchestrator import scene
 from orchestrator.live import LiveView
 from orchestrator.scene import SceneBuilder
 from services.trace_limits import check_trace, loads_message
+from services import methods
 from services import protocol as p
 from services.settings import Scenario
 
@@ -180,6 +181,8 @@ class Recorder:
         self._writer.add_metadata("versions", {**package_versions(),
                                                "protocol": str(p.PROTOCOL_VERSION)})
         self._writer.add_metadata("run", {"run_id": run_id, **(extra_metadata or {})})
+        if scenario is not None:   # which planner method ran, and from where (a plugin's package)
+            self._writer.add_metadata("method", methods.record(scenario.planner.method))
         self._writer.flush()
         self._file.flush()   # from here on the trace opens, with its scenario and versions
         self._closed = False

@@ -22,7 +22,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from services import protocol
+from services import methods, protocol
 
 #: Every position in a scenario (start, goal, workspace, base station, obstacles) lies
 #: within +-SITE_LIMIT_M: a 28 GHz small cell spans metres to hundreds of metres, and this
@@ -33,11 +33,13 @@ MAX_SPECTRAL_EFFICIENCY = 64.0
 #: planner.method: the proposed method first, then the paper's two baselines (Sec. V), then
 #: the reference policies beyond the paper (services/planner/rate_only.py, fixed_rate.py,
 #: offline.py).
-METHODS = ("proposed", "motion_baseline", "comm_baseline", "rate_only", "best_fixed_rate",
-           "offline_optimum", "energy_nmpc")
+#: (The built-in methods; services/methods.py registers them with plugins.)
+METHODS = methods.BUILT_IN_NAMES
 BASELINES = METHODS[1:]
-#: What a compare runs unless told otherwise: energy_nmpc is new and opt-in (--methods).
-DEFAULT_METHODS = METHODS[:6]
+#: What a compare runs unless told otherwise, by the methods' roles: energy_nmpc is a
+#: candidate, opt-in (--methods).
+DEFAULT_METHODS = tuple(m.name for m in methods.BUILT_INS
+                        if m.role in methods.DEFAULT_COMPARE_ROLES)
 
 #: The largest seed (numpy's SeedSequence takes any non-negative integer; the wire format's
 #: integers are int64).
@@ -78,10 +80,12 @@ class ScenarioError(ValueError):
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
-       lo_open: bool = False, choices: tuple | None = None, length: int | None = None):
-    """A dataclass field with its validation rule and documentation attached."""
+       lo_open: bool = False, choices: tuple | None = None, length: int | None = None,
+       check=None):
+    """A dataclass field with its validation rule and documentation attached. ``check``:
+    value -> None, or what is wrong with it (for rules a range or list cannot state)."""
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices,
-            "length": length}
+            "length": length, "check": check}
     if isinstance(default, (list, dict)):
         raise TypeError("use tuples for sequence defaults (settings are frozen)")
     return field(default=default, metadata=meta)
@@ -235,8 +239,10 @@ class PlannerSettings:
                                  "optimum, not a bound; the bound is the summary's energy_floor_J), "
                                  "'energy_nmpc' (beyond the paper: an NMPC whose cost is the "
                                  "energy the summary counts, with a cost-to-go and a time knob "
-                                 "instead of the paper's tracking terms)",
-                     choices=METHODS)
+                                 "instead of the paper's tracking terms); or a plugin's method "
+                                 "(an entry point's name, `cosim methods`) or "
+                                 "'package.module:Class' (docs/extending.md)",
+                     check=methods.problem)
     horizon: int = _f(30, "prediction horizon N (steps)", lo=2, hi=200)
     input_weights: tuple[float, float, float] = _f(
         (0.5, 0.1, 0.0), "W = diag(v, omega, R) of the input cost l_u", length=3, lo=0.0)
@@ -646,6 +652,9 @@ def _scalar(tp, value, key: str, meta):
             raise ScenarioError(key, value, "must be a string" + _choices(meta))
         if meta.get("choices") and value not in meta["choices"]:
             raise ScenarioError(key, value, "must be" + _choices(meta))
+        problem = meta["check"](value) if meta.get("check") else None
+        if problem:
+            raise ScenarioError(key, value, problem)
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -1,4 +1,5 @@
-"""Plain value types shared by the pure cores (no Zenoh, no msgpack here).
+"""Plain value types shared by the pure cores (no Zenoh, no msgpack here), and the
+interface a planner method implements (``Planner``).
 
 The wire protocol (services/protocol.py) converts between these and messages; the cores
 only ever see these.
@@ -7,6 +8,7 @@ only ever see these.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 
 @dataclass(frozen=True)
@@ -78,3 +80,42 @@ class Observation:
     buffer_Mb: float
     last_command: Command
     obstacles: tuple[Obstacle, ...]
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    """One decision: the command to apply and the plan it came from.
+
+    On a failed solve, ``command`` is the fallback (the previous plan's next input clipped
+    to the rate limits, or braking) and the plan fields show the solver's last iterate.
+    """
+    command: Command                            # first input u_0
+    plan_xy: tuple[tuple[float, float], ...]    # predicted positions, j = 0..N
+    plan_buffer_Mb: tuple[float, ...]           # predicted buffer, j = 0..N
+    plan_rate_Mbps: tuple[float, ...]           # planned rates, j = 0..N-1
+    plan_v_mps: tuple[float, ...]               # planned speeds, j = 0..N-1
+    plan_omega_radps: tuple[float, ...]         # planned turn rates, j = 0..N-1
+    solve_ms: float                             # wall-clock of the solver call only
+    iterations: int
+    status: str                                 # solver's return status
+    success: bool
+
+
+class Planner(Protocol):
+    """A planner method (services/methods.py registers them by name).
+
+    Built once per run as ``Planner(scenario)`` (services.settings.Scenario: every
+    parameter of the run), then asked once per 100 ms step, in step order:
+
+        make_step(obs: Observation) -> PlannerOutput
+
+    ``obs`` is what the robot knows at step k (its pose, buffer, last applied command, the
+    obstacles as measured); the returned ``command`` goes through the safety filter to the
+    world. The plan fields may hold a single stage (``plan_xy`` = the current position,
+    the others the command's values): the safety filter's real-time fallback takes the
+    plan's next input when there is one. A planner keeps whatever state it needs between
+    steps; it must not read the clock or anything but its inputs, so that a seed's run is
+    the same every time.
+    """
+
+    def make_step(self, obs: Observation) -> PlannerOutput: ...

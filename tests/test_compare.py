@@ -17,7 +17,7 @@ import pytest
 from experiments import compare, random_scenario, stats, sweep
 from tests.helpers import SCENARIOS
 from experiments.batch import code_version, execute, parse_seeds, run_key
-from services.settings import Scenario, ScenarioError
+from services.settings import METHODS, Scenario, ScenarioError
 
 
 def test_estimate_hand_computed():
@@ -54,7 +54,7 @@ def test_aggregate_pairs_by_seed_and_flags_worse_runs():
     for seed, (p_, m_, c_) in {1: (100.0, 200.0, 110.0), 2: (120.0, 150.0, 100.0), 3: (90.0, 300.0, 95.0)}.items():
         results += [_summary("proposed", "report", seed, p_), _summary("motion_baseline", "report", seed, m_),
                     _summary("comm_baseline", "report", seed, c_)]
-        results += [_summary(m, "clip", seed, 1.0, lost=10.0 * seed) for m in compare.METHODS]
+        results += [_summary(m, "clip", seed, 1.0, lost=10.0 * seed) for m in METHODS]
     results.append({"status": "failed", "method": "proposed", "power_policy": "clip", "seed": 9,
                     "error": "service 'planner' stopped"})
     agg = compare.aggregate(results)

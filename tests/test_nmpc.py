@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from services.planner import solvers
-from services.planner.nmpc import NmpcPlanner, PlannerOutput
-from services.types import Command, Observation, Obstacle, Pose
+from services.planner.nmpc import NmpcPlanner
+from services.types import Command, Observation, Obstacle, PlannerOutput, Pose
 from tests import helpers
 
 PSI = 500.0

@@ -230,11 +230,6 @@ def test_no_trace_is_an_error(tmp_path):
         plots.plot_directory(tmp_path)
 
 
-def test_every_method_has_a_name_and_a_colour_of_its_own():
-    assert set(plots.METHOD_NAMES) == set(plots.METHODS) == set(plots.METHOD_COLOURS)
-    assert len(set(plots.METHOD_COLOURS.values())) == len(plots.METHODS)
-
-
 def test_offline_optimums_targets_do_not_label_a_run():
     class Run:
         def __init__(self, method, targets):

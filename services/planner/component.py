@@ -10,6 +10,7 @@ measured link; it waits for channel/link only so that the cycle order is total
 
 from __future__ import annotations
 
+from services import methods
 from services import protocol as p
 from services.component import Component, Reaction
 from services.settings import Scenario
@@ -21,19 +22,9 @@ class PlannerComponent(Component):
                          (p.PLANNER_COMMAND, p.PLANNER_STATS), "on_state"),)
 
     def __init__(self, scenario: Scenario):
-        # Imported here: reading the contract (services/dataflow.py) must not load CasADi.
-        if scenario.planner.method == "best_fixed_rate":
-            from services.planner.fixed_rate import FixedRatePlanner
-            self.planner = FixedRatePlanner(scenario)
-        elif scenario.planner.method == "offline_optimum":
-            from services.planner.offline import OfflineOptimumPlanner
-            self.planner = OfflineOptimumPlanner(scenario)
-        elif scenario.planner.method == "rate_only":
-            from services.planner.rate_only import RateOnlyPlanner
-            self.planner = RateOnlyPlanner(scenario)
-        else:
-            from services.planner.nmpc import NmpcPlanner
-            self.planner = NmpcPlanner(scenario)
+        # The method's class is imported here: reading the contract (services/dataflow.py)
+        # must not load CasADi. An unknown method is an error (services/methods.py).
+        self.planner = methods.method(scenario.planner.method).create(scenario)
 
     def on_state(self, step: int, inputs: dict) -> dict:
         out = self.planner.make_step(p.observation_of(inputs[p.WORLD_STATE]))

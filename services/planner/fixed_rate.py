@@ -37,9 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.planner.nmpc import PlannerOutput
 from services.settings import Scenario
-from services.types import Command, Observation
+from services.types import Command, Observation, PlannerOutput
 
 WAITS_S = np.concatenate([np.arange(0.0, 9.99, 0.5), np.arange(10.0, 30.01, 1.0)])
 OFFSETS_M = np.arange(-3.0, 3.01, 0.5)

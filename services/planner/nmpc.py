@@ -159,7 +159,7 @@ from services.channel.model import line_of_sight
 from services.planner import solvers
 from services.planner.layout import NZ, DecisionLayout, ParameterLayout, RowLayout
 from services.settings import Scenario
-from services.types import Command, Observation
+from services.types import Command, Observation, PlannerOutput
 
 _LN2 = math.log(2.0)
 _LN10_OVER_10 = math.log(10.0) / 10.0
@@ -203,25 +203,6 @@ FORWARD_STARTS = (("stand still", 0.0, 0.0), ("creep", 0.3, 0.0), ("straight", 1
 #: sqrt((a - b)^2 + e^2)) / 2 by at most e / 2.
 SMOOTH_POWER_M2PS3 = 0.005   # v a and omega beta (m^2/s^3, rad^2/s^3)
 SMOOTH_SPEED_MPS = 0.002     # |v|, |b omega| and their max (m/s)
-
-
-@dataclass(frozen=True)
-class PlannerOutput:
-    """One decision: the command to apply and the plan it came from.
-
-    On a failed solve, ``command`` is the fallback (the previous plan's next input clipped
-    to the rate limits, or braking) and the plan fields show the solver's last iterate.
-    """
-    command: Command                            # first input u_0
-    plan_xy: tuple[tuple[float, float], ...]    # predicted positions, j = 0..N
-    plan_buffer_Mb: tuple[float, ...]           # predicted buffer, j = 0..N
-    plan_rate_Mbps: tuple[float, ...]           # planned rates, j = 0..N-1
-    plan_v_mps: tuple[float, ...]               # planned speeds, j = 0..N-1
-    plan_omega_radps: tuple[float, ...]         # planned turn rates, j = 0..N-1
-    solve_ms: float                             # wall-clock of the solver call only
-    iterations: int
-    status: str                                 # solver's return status
-    success: bool
 
 
 @dataclass(frozen=True)

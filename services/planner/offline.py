@@ -79,9 +79,9 @@ import numpy as np
 from services import threads
 from services.channel.model import ChannelModel
 from services.planner import fixed_rate
-from services.planner.nmpc import NmpcPlanner, PlannerOutput
+from services.planner.nmpc import NmpcPlanner
 from services.settings import Scenario
-from services.types import Command, Obstacle, Observation, Pose
+from services.types import Command, Observation, Obstacle, PlannerOutput, Pose
 from services.world.core import WorldCore
 from services.world.energy import motion_energy_J
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from services.planner.nmpc import NmpcPlanner, PlannerOutput
+from services.planner.nmpc import NmpcPlanner
 from services.settings import Scenario
-from services.types import Command, Observation
+from services.types import Command, Observation, PlannerOutput
 
 
 class RateOnlyPlanner:

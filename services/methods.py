@@ -1,0 +1,255 @@
+"""The registry of planner methods: the built-in ones and plugins by name, with what the
+tools need to know (services/registry.py is the registry of services).
+
+A method is a class built once per run from the scenario, whose one runtime call is
+``make_step(obs) -> PlannerOutput`` (the ``Planner`` interface of services/types.py). It is
+registered in one of three ways, all listed by ``cosim methods``:
+
+- built in (``BUILT_INS`` below; the paper's methods and the references beyond it);
+- a Python entry point of a installed package, in the group ``ENTRY_POINT_GROUP``: the
+  entry point's name is the method's name, its value ``"package.module:Class"``
+  (examples/custom_planner/pyproject.toml);
+- a scenario's ``planner.method = "package.module:Class"``: the class itself, named by
+  that string (the module must be importable where the planner runs; a scenario that
+  names a module makes every process of the run import it, so run such scenarios from
+  sources you trust; standard-library modules are refused).
+
+A plugin's metadata are optional class attributes of its class: ``label`` (tables and
+figures; default: the name), ``colour`` (a matplotlib colour; default: one of
+``PLUGIN_COLOURS`` by name), ``role`` (one of ``ROLES``; default ``"candidate"``) and
+``description`` (one line; default: the class docstring's first line). What a default
+compare runs follows from the roles (``DEFAULT_COMPARE_ROLES``): a new method is never a
+baseline by accident. Only built-in methods take targets from another run (their arrival
+time from the proposed run: orchestrator/offline_targets.py).
+
+An unknown name is an error that lists the known ones, never a silent fallback.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib
+import importlib.metadata
+import re
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+
+ENTRY_POINT_GROUP = "mmwave_cosim.methods"
+#: proposed: the method under study; baseline: what it is compared with (the paper's two);
+#: reference: a yardstick beyond the paper (a policy with more knowledge or a searched
+#: plan); candidate: a new method to evaluate, run only when asked for (--methods).
+ROLES = ("proposed", "baseline", "reference", "candidate")
+DEFAULT_COMPARE_ROLES = ("proposed", "baseline", "reference")
+#: Colours of plugins without their own, distinct from the built-ins' on the figures' maps.
+PLUGIN_COLOURS = ("#ffffff", "#9e9eff", "#ff9e9e", "#7fffd4", "#f4a460", "#dda0dd")
+#: "package.module:Class" as a scenario's planner.method.
+TARGET_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
+#: A plugin's method name (its entry point's name).
+NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,39}$")
+
+
+class UnknownMethod(ValueError):
+    def __init__(self, name: str, problem: str):
+        self.name, self.problem = name, problem
+        super().__init__(f"planner method {name!r}: {problem}")
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    name: str
+    target: str              # "package.module:Class" of its planner
+    label: str
+    colour: str
+    role: str
+    description: str
+    needs_targets: bool = False
+    source: str = "built-in"  # built-in | entry point | scenario
+    package: str = "mmwave-cosim"
+    version: str = ""
+    error: str = ""           # why a registered plugin cannot be loaded ("" = it can)
+
+    def load(self) -> type:
+        module, _, cls = self.target.partition(":")
+        return getattr(importlib.import_module(module), cls)
+
+    def create(self, scenario):
+        """The planner of this method for one run."""
+        if self.error:
+            raise UnknownMethod(self.name, self.error)
+        return self.load()(scenario)
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "label": self.label, "role": self.role,
+                "colour": self.colour, "needs_targets": self.needs_targets,
+                "description": self.description, "target": self.target,
+                "source": self.source, "package": self.package, "version": self.version,
+                **({"error": self.error} if self.error else {})}
+
+
+def _version_of(package: str) -> str:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return ""
+
+
+def _built_in(name, target, label, colour, role, description, needs_targets=False) -> MethodInfo:
+    return MethodInfo(name=name, target=target, label=label, colour=colour, role=role,
+                      description=description, needs_targets=needs_targets,
+                      version=_version_of("mmwave-cosim"))
+
+
+_NMPC = "services.planner.nmpc:NmpcPlanner"
+#: The built-in methods, in the order of every table (the proposed method first).
+BUILT_INS = (
+    _built_in("proposed", _NMPC, "proposed", "#ff7f0e", "proposed",
+              "the paper's NMPC: motion and transmission rate co-optimised (Sec. IV-A)"),
+    _built_in("motion_baseline", _NMPC, "motion baseline", "#00e5ff", "baseline",
+              "the paper's motion-only NMPC: no communication terms, R = psi (Sec. V)"),
+    _built_in("comm_baseline", _NMPC, "communication baseline", "#ff4fd8", "baseline",
+              "the paper's NMPC with the communication terms but R = psi (Sec. V)"),
+    _built_in("rate_only", "services.planner.rate_only:RateOnlyPlanner", "rate only", "#ffd700",
+              "reference", "the motion baseline's motion, the proposed method's rates along it"),
+    _built_in("best_fixed_rate", "services.planner.fixed_rate:FixedRatePlanner",
+              "best fixed rate", "#a0ff40", "reference",
+              "R = psi: the cheapest of a searched grid of wait-then-drive plans"),
+    _built_in("offline_optimum", "services.planner.offline:OfflineOptimumPlanner",
+              "clairvoyant reference", "#c8a2ff", "reference",
+              "one whole-mission problem with the future known, arriving with the proposed run",
+              needs_targets=True),
+    _built_in("energy_nmpc", _NMPC, "energy NMPC", "#ff3b3b", "candidate",
+              "an NMPC whose cost is the energy the summary counts (beyond the paper)",
+              needs_targets=True),
+)
+BUILT_IN_NAMES = tuple(m.name for m in BUILT_INS)
+
+
+def _plugin_info(name: str, target: str, source: str, package: str, version: str) -> MethodInfo:
+    """A plugin's entry, its metadata read off its class (imported now)."""
+    colour = PLUGIN_COLOURS[int(hashlib.sha256(name.encode()).hexdigest(), 16) % len(PLUGIN_COLOURS)]
+    info = MethodInfo(name=name, target=target, label=name, colour=colour, role="candidate",
+                      description="", source=source, package=package, version=version)
+    try:
+        cls = info.load()
+    except Exception as exc:   # a broken plugin is listed with its error, not fatal
+        return replace(info, error=f"cannot import {target}: {type(exc).__name__}: {exc}"[:300])
+    if not callable(getattr(cls, "make_step", None)):
+        return replace(info, error=f"{target} has no make_step(obs) method")
+    role = getattr(cls, "role", "candidate")
+    if role not in ROLES:
+        return replace(info, error=f"{target}.role = {role!r}: one of {', '.join(ROLES)}")
+    doc = (cls.__doc__ or "").strip().splitlines()
+    return replace(info, label=str(getattr(cls, "label", name))[:60],
+                   colour=str(getattr(cls, "colour", colour)), role=role,
+                   description=str(getattr(cls, "description", doc[0] if doc else ""))[:200])
+
+
+@functools.cache
+def methods() -> dict[str, MethodInfo]:
+    """Every registered method by name: the built-ins, then the entry points' (sorted by
+    name). An entry point that reuses a built-in's name or is not a valid name is listed
+    under an error, and the built-in stays."""
+    out = {m.name: m for m in BUILT_INS}
+    found = sorted(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)
+    for ep in found:
+        dist = getattr(ep, "dist", None)
+        package = dist.metadata["Name"] if dist is not None else "?"
+        version = dist.version if dist is not None else ""
+        info = _plugin_info(ep.name, ep.value, "entry point", package, version)
+        if ep.name in out or not NAME_RE.match(ep.name):
+            why = ("a built-in method's name" if ep.name in BUILT_IN_NAMES
+                   else "registered twice" if ep.name in out
+                   else f"not a method name ({NAME_RE.pattern})")
+            key = f"{ep.name} ({package})"
+            out[key] = replace(info, name=key, error=f"entry point {ep.name!r}: {why}")
+            continue
+        if not TARGET_RE.match(ep.value):
+            info = replace(info, error=f"entry point value {ep.value!r} is not 'package.module:Class'")
+        out[ep.name] = info
+    return out
+
+
+def method(name: str) -> MethodInfo:
+    """The method of a planner.method value: a registered name, or 'package.module:Class'."""
+    known = methods()
+    if name in known and not known[name].error:
+        return known[name]
+    if name in known:
+        raise UnknownMethod(name, known[name].error)
+    if len(name) <= 200 and TARGET_RE.match(name):
+        top = name.partition(":")[0].split(".")[0]
+        if top in sys.stdlib_module_names or top.startswith("_"):
+            # A scenario file is input from anyone: naming a module makes the run import
+            # it, so at least none of the standard library's (some act when imported).
+            raise UnknownMethod(name, f"{top!r} is a standard-library module, not a planner package")
+        info = _plugin_info(name, name, "scenario", top, _version_of(top))
+        if info.error:
+            raise UnknownMethod(name, info.error)
+        return info
+    raise UnknownMethod(name, "must be one of " + ", ".join(map(repr, usable()))
+                        + " (the registered methods: cosim methods) or 'package.module:Class'")
+
+
+def usable() -> list[str]:
+    return [n for n, m in methods().items() if not m.error]
+
+
+def problem(name: str) -> str | None:
+    """Why ``name`` is not a usable planner.method, or None (the scenario's check)."""
+    try:
+        method(name)
+    except UnknownMethod as exc:
+        return exc.problem
+    return None
+
+
+def record(name: str) -> dict[str, str]:
+    """What a run records of its method (trace metadata 'method', summary 'method_source'):
+    name, label, role, class, and where it comes from (built-in, entry point or scenario;
+    package and version)."""
+    info = method(name).as_dict()
+    return {k: str(info[k]) for k in ("name", "label", "role", "target", "source", "package",
+                                      "version")}
+
+
+def default_compare() -> list[str]:
+    """The methods a compare runs unless told otherwise: those whose role is in
+    DEFAULT_COMPARE_ROLES, in registry order."""
+    return [n for n, m in methods().items() if not m.error and m.role in DEFAULT_COMPARE_ROLES]
+
+
+def rank(name: str) -> int:
+    """The place of ``name`` in every table: registry order (built-ins first), then the rest."""
+    known = list(methods())
+    return known.index(name) if name in known else len(known)
+
+
+def order(names) -> list[str]:
+    """``names`` in registry order (built-ins first), unregistered ones last as given."""
+    return sorted(dict.fromkeys(names), key=rank)
+
+
+class _FieldOf(Mapping):
+    """name -> one field of its MethodInfo, for registered methods and 'package.module:Class'
+    alike (``LABELS``, ``COLOURS``: what the tables and figures call and paint a method)."""
+
+    def __init__(self, field_name: str):
+        self._field = field_name
+
+    def __getitem__(self, name: str) -> str:
+        try:
+            return getattr(method(name), self._field)
+        except UnknownMethod:
+            raise KeyError(name) from None
+
+    def __iter__(self):
+        return iter(usable())
+
+    def __len__(self) -> int:
+        return len(usable())
+
+
+LABELS: Mapping[str, str] = _FieldOf("label")
+COLOURS: Mapping[str, str] = _FieldOf("colour")

@@ -1,0 +1,134 @@
+"""The registry of planner methods (services/methods.py) and the plugin example
+(examples/custom_planner), installed and run as a user would."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from experiments import plots
+from orchestrator.inprocess import run_inprocess
+from orchestrator.scenario import load_scenario
+from services import methods
+from services.settings import DEFAULT_METHODS, METHODS, ScenarioError
+from tests.helpers import REPO, SCENARIOS
+
+EXAMPLE = REPO / "examples" / "custom_planner"
+
+
+def _env(*paths) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([*map(str, paths), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _cosim(*args, env=None, timeout=600):
+    return subprocess.run([sys.executable, "-m", "cosim.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, env=env, cwd=REPO)
+
+
+def test_every_built_in_has_a_label_a_colour_and_a_role_of_its_own():
+    built_in = [methods.method(m) for m in METHODS]
+    assert [m.name for m in built_in] == list(methods.BUILT_IN_NAMES)
+    assert len({m.label for m in built_in}) == len({m.colour for m in built_in}) == len(METHODS)
+    assert all(m.role in methods.ROLES and m.source == "built-in" for m in built_in)
+    assert {m: plots.METHOD_NAMES[m] for m in METHODS} == {m.name: m.label for m in built_in}
+    assert set(plots.METHOD_COLOURS) == set(plots.METHOD_NAMES) >= set(METHODS)
+
+
+def test_a_default_compare_runs_the_roles_not_a_tuples_order():
+    assert methods.default_compare()[:len(DEFAULT_METHODS)] == list(DEFAULT_METHODS)
+    assert "energy_nmpc" not in DEFAULT_METHODS and methods.method("energy_nmpc").role == "candidate"
+    assert all(methods.method(m).role in methods.DEFAULT_COMPARE_ROLES for m in DEFAULT_METHODS)
+
+
+@pytest.mark.parametrize("value, words", [
+    ("no_such_method", "must be one of 'proposed'"),
+    ("os:system", "standard-library module"),
+    ("no_such_package.planner:Planner", "cannot import no_such_package.planner"),
+    ("services.types:Command", "has no make_step"),
+])
+def test_an_unknown_method_is_an_error_that_names_the_known_ones(value, words):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(SCENARIOS / "scenario1.toml", [("planner.method", value)])
+    assert err.value.key == "planner.method" and words in str(err.value)
+
+
+def test_an_unknown_method_on_the_command_line_exits_2_and_lists_the_methods(tmp_path):
+    proc = _cosim("run", SCENARIOS / "scenario1.toml", "--method", "no_such_method",
+                  "--out", tmp_path / "r", timeout=60)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert all(f"'{m}'" in proc.stderr for m in METHODS)
+    assert not (tmp_path / "r").exists()
+
+
+def _example_copy(tmp_path):
+    """The example's sources in a folder of their own (pip builds in the source tree)."""
+    copy = tmp_path / "custom_planner"
+    shutil.copytree(EXAMPLE, copy, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    return copy
+
+
+def test_a_scenario_can_name_a_planner_class_and_the_run_records_where_it_came_from(monkeypatch, tmp_path):
+    """planner.method = 'package.module:Class' (no installation): the example's class,
+    importable from its folder, runs a whole mission in process."""
+    monkeypatch.syspath_prepend(str(_example_copy(tmp_path)))
+    target = "straight_planner:StraightLinePlanner"
+    sc, _ = load_scenario(SCENARIOS / "scenario2.toml", [("planner.method", target), ("seed", 1)])
+    summary = run_inprocess(sc).summary
+    assert summary["reached_goal"] and summary["collisions"] == 0
+    assert summary["method"] == target
+    assert summary["method_source"] == {"name": target, "label": "straight line", "role": "candidate",
+                                        "target": target, "source": "scenario",
+                                        "package": "straight_planner", "version": ""}
+
+
+def test_a_broken_plugin_is_listed_with_its_error_and_cannot_run(tmp_path):
+    """An installed distribution whose entry point names a module that is not there."""
+    dist = tmp_path / "site" / "broken_plugin-1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(
+        f"[{methods.ENTRY_POINT_GROUP}]\nbroken = not_installed_module:Planner\n"
+        "proposed = not_installed_module:Planner\n")
+    env = _env(tmp_path / "site")
+    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)}
+    assert "cannot import not_installed_module" in listed["broken"]["error"]
+    assert listed["proposed"]["source"] == "built-in"          # a plugin cannot replace a built-in
+    assert "a built-in method's name" in listed["proposed (broken-plugin)"]["error"]
+    proc = _cosim("run", SCENARIOS / "scenario1.toml", "--method", "broken",
+                  "--out", tmp_path / "r", env=env, timeout=60)
+    assert proc.returncode == 2 and "cannot import not_installed_module" in proc.stderr
+
+
+def test_the_installed_example_plugin_appears_and_compares_like_a_built_in(tmp_path, no_leftover_processes):
+    """examples/custom_planner installed with pip (into a folder of its own, so the test
+    environment stays as it was): `cosim methods` lists it from its entry point, and a
+    compare runs it beside the proposed method and writes its rows under its name."""
+    site = tmp_path / "site"
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target",
+                          str(site), str(_example_copy(tmp_path))], capture_output=True, text=True,
+                         timeout=300)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    env = _env(site)
+    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)}
+    assert listed["straight_line"]["source"] == "entry point"
+    assert (listed["straight_line"]["package"], listed["straight_line"]["version"]) == ("straight-planner", "0.1.0")
+    assert listed["straight_line"]["label"] == "straight line" and "error" not in listed["straight_line"]
+    out = tmp_path / "cmp"
+    proc = _cosim("compare", SCENARIOS / "scenario1.toml", "--seeds", "1-2", "--methods", "proposed",
+                  "straight_line", "--jobs", "2", "--out", out, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads((out / "compare.json").read_text())
+    mine = [r for r in data["runs"] if r["method"] == "straight_line"]
+    assert len(mine) == 4 and all(r["status"] == "ok" and r["reached_goal"] for r in mine)
+    assert data["reductions"]["straight_line"]["n"] == 2   # paired like a built-in baseline
+    summary = json.loads((out / "runs" / "straight_line-report-s1" / "summary.json").read_text())
+    assert summary["method_source"]["source"] == "entry point"
+    assert summary["method_source"]["package"] == "straight-planner"
+    assert "| proposed | straight_line |" in (out / "compare.md").read_text()
