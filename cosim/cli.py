@@ -215,6 +215,7 @@ def cmd_run(args) -> int:
     try:
         result = Lockstep(scenario, text, out, run_id=args.run_id, port=args.port, progress=progress,
                           spawn_services=not (args.external_services or args.zenoh_config),
+                          external=tuple(args.external or ()),
                           zenoh_config_file=args.zenoh_config,
                           secret_file=args.secret_file, live_port=args.live).run()
     except OutputError as exc:   # a link planted since the check above, or a busy directory
@@ -581,8 +582,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not start the services; wait for services started by hand with "
                           "`cosim service NAME --run-id ID --endpoint tcp/127.0.0.1:PORT "
                           "--secret-file FILE`")
+    run.add_argument("--external", action="append", choices=p.SERVICES, metavar="SERVICE",
+                     help="start every service but this one (repeatable: "
+                          f"{', '.join(p.SERVICES)}) and wait for it to join: a service of "
+                          "your own that speaks the protocol (docs/protocol.md; "
+                          "examples/external_planner), started with --run-id, --endpoint and "
+                          "--secret-file as `cosim service` is")
     run.add_argument("--secret-file", metavar="FILE",
-                     help="with --external-services: the run's secret, which every message is "
+                     help="with --external(-services): the run's secret, which every message is "
                           "authenticated with (read if it exists, else created with mode 600; "
                           "default DIR/run.secret). Give the same file to every service")
     run.add_argument("--zenoh-config", metavar="FILE",

@@ -891,6 +891,22 @@ def build(root: Path) -> tuple[str, str]:
             except Missing as exc:
                 missing.append(f"energy_nmpc against the best fixed rate: {exc}")
             body.append("")
+        try:
+            energy_compares = {key: load_compare(root, f"energy-{key}") for key in ("scenario1", "scenario2")}
+            try:
+                psi_runs = load_sweep(root, "energy-psi-scenario2")
+            except Missing as exc:
+                missing.append(f"energy_nmpc at psi = 100 and 1000 Mbps: {exc}")
+                psi_runs = []
+            body += ["**The paper's behaviours on energy_nmpc's traces** (the proposed method's "
+                     "claims and criteria of \"The paper's behaviours\" above; the psi rows from `cosim "
+                     "sweep scenarios/scenario2.toml --grid buffer.psi_Mbps=100,1000 --methods "
+                     "energy_nmpc --seeds 1-5`):", "",
+                     "| the paper's claim, of energy_nmpc | measured |", "|---|---|",
+                     *method_behaviour_rows("energy_nmpc", energy_compares["scenario1"],
+                                            energy_compares["scenario2"], psi_runs), ""]
+        except Missing as exc:
+            missing.append(f"energy_nmpc's behaviours: {exc}")
         random_root = root / "energy-matched-random"
         tables = [(load_front(root, f"energy-matched-random/{path.stem}"), path)
                   for path in sorted(random_root.glob("random-*.toml"),

@@ -42,7 +42,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import msgpack
 import zenoh
@@ -180,7 +180,8 @@ class Lockstep:
                  progress: Callable[[int, dict], None] | None = None,
                  spawn_services: bool = True, zenoh_config_file: str | None = None,
                  secret_file: str | Path | None = None, summary_fields: dict | None = None,
-                 live_port: int | None = None, pool: "ServicePool | None" = None):
+                 live_port: int | None = None, pool: "ServicePool | None" = None,
+                 external: Sequence[str] = ()):
         try:   # offline_optimum: its targets come from the proposed run (recorded with the run)
             self.scenario = with_offline_targets(scenario)
         except ValueError as exc:
@@ -190,14 +191,21 @@ class Lockstep:
         self.run_id = p.check_run_id(run_id or new_run_id(scenario))
         self.port = port
         self.progress = progress
-        # False: the services are started by hand (`cosim service NAME --run-id ID
-        # --endpoint ...`, possibly on other hosts); the orchestrator waits for their tokens.
-        self.spawn_services = spawn_services
+        # The services started by hand or by another program (`cosim service NAME --run-id
+        # ID --endpoint ...`, examples/external_planner, possibly on other hosts): the run
+        # starts the others and waits for these to say they are ready. spawn_services=False:
+        # all of them.
+        self.external = tuple(p.SERVICES) if not spawn_services else tuple(
+            name for name in p.SERVICES if name in external)
+        unknown = sorted(set(external) - set(p.SERVICES))
+        if unknown:
+            raise ValueError(f"external services {unknown}: the services are {', '.join(p.SERVICES)}")
+        self.spawn_services = not set(p.SERVICES) <= set(self.external)
         self.zenoh_config_file = zenoh_config_file
         # A batch's service pool (orchestrator/pool.py): its router session and its service
         # processes serve this run and the next; None: this run starts and stops its own.
         self.pool = pool
-        if pool is not None and (not spawn_services or zenoh_config_file or port):
+        if pool is not None and (self.external or zenoh_config_file or port):
             raise ValueError("a pooled run uses the pool's services, session and port")
         # cosim run --live: serve the trace's channels over Foxglove's WebSocket protocol.
         self.live_port = live_port
@@ -207,7 +215,7 @@ class Lockstep:
         # The run's secret: every message of the run carries a tag made with it
         # (services/protocol.py, "authenticity"). Spawned services get it on stdin; services
         # started by hand read ``secret_file`` (created, mode 600, if it does not exist).
-        if secret_file is None and not spawn_services:
+        if secret_file is None and self.external:
             secret_file = self.out_dir / "run.secret"
         self.secret_file = Path(secret_file) if secret_file else None
         self.secret = self._load_or_create_secret() if self.secret_file else p.new_secret()
@@ -259,7 +267,7 @@ class Lockstep:
         env = threads.single_threaded_env()
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        for name in p.SERVICES:
+        for name in (n for n in p.SERVICES if n not in self.external):
             log = open_for_writing(logs / f"{name}.log")
             self.procs[name] = subprocess.Popen(
                 [sys.executable, "-m", f"services.{name}", "--run-id", self.run_id,
@@ -398,11 +406,12 @@ class Lockstep:
                 self._recorder = recorder
             if self.spawn_services:
                 self._start_services(endpoint)
-            else:
+            if self.external:
                 how = (f"--zenoh-config <its config> (router at {endpoint})" if self.zenoh_config_file
                        else f"--endpoint {endpoint}")
-                print(f"waiting for services: cosim service NAME --run-id {self.run_id} {how} "
-                      f"--secret-file {self.secret_file}", file=sys.stderr, flush=True)
+                print(f"waiting for services {', '.join(self.external)}: cosim service NAME "
+                      f"--run-id {self.run_id} {how} --secret-file {self.secret_file}",
+                      file=sys.stderr, flush=True)
             self._wait_ready(inbox)
             for step in range(sc.max_steps + 1):
                 self.current_step = step

@@ -159,6 +159,38 @@ def test_services_started_by_hand(short_scenario_file, tmp_path, no_leftover_pro
                 proc.wait()
 
 
+def test_one_service_started_by_hand_beside_the_runs_own(short_scenario_file, tmp_path,
+                                                          no_leftover_processes):
+    """external=("planner",) (`cosim run --external planner`): the run starts world, channel
+    and safety itself and waits for the planner; the messages are those of a run that
+    starts all four."""
+    from orchestrator.lockstep import free_port
+    from services.runtime import write_secret_file
+    scenario, _ = load_scenario(short_scenario_file(duration=0.5))
+    port = free_port()
+    secret_file = tmp_path / "run.secret"
+    write_secret_file(secret_file)
+    planner = subprocess.Popen([sys.executable, "-m", "cosim.cli", "service", "planner",
+                                "--run-id", "one-by-hand", "--endpoint", f"tcp/127.0.0.1:{port}",
+                                "--secret-file", str(secret_file)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        run = Lockstep(scenario, "", tmp_path / "one", run_id="one-by-hand", port=port,
+                       secret_file=secret_file, external=("planner",))
+        run.run()
+        assert sorted(run.procs) == ["channel", "safety", "world"]
+        assert planner.wait(timeout=10) == 0
+    finally:
+        if planner.poll() is None:
+            planner.kill()
+            planner.wait()
+    Lockstep(scenario, "", tmp_path / "all", run_id="all-spawned").run()
+    assert (deterministic_messages(tmp_path / "one" / "trace.mcap", "one-by-hand")
+            == deterministic_messages(tmp_path / "all" / "trace.mcap", "all-spawned"))
+    with pytest.raises(ValueError, match="the services are"):
+        Lockstep(scenario, "", tmp_path / "x", external=("planer",))
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupting_cosim_run_leaves_a_readable_trace_and_no_process(short_scenario_file, tmp_path,
                                                                        sig, no_leftover_processes):
