@@ -154,7 +154,8 @@ not an MCAP well-known encoding, JSON is, so Foxglove and the `mcap` Python read
 without a custom decoder). `log_time` and `publish_time` are the simulated time in
 nanoseconds. Metadata records: `scenario` (`toml`: the file as written, `resolved_json`:
 the settings after overrides), `versions` (package versions, protocol), `run` (run id,
-endpoint, command line). The writer closes a chunk after every step and ends the file with a
+endpoint, command line, the services it did not start), `method` (the planner method: name,
+label, role, class, where it comes from; services/methods.py). The writer closes a chunk after every step and ends the file with a
 provisional footer until the real one is written, so the file opens at any moment. Beside
 these channels the trace holds a Foxglove view of the run on stable topics (`/scene`, `/tf`,
 `/robot/pose`, `/robot/path`, `/plan`: Foxglove's own protobuf schemas; `/series`: JSON),
@@ -166,6 +167,51 @@ from orchestrator.recorder import read_messages, read_metadata
 for key, log_time_ns, message in read_messages("runs/x/trace.mcap"):
     ...
 ```
+
+## A service of your own
+Any program that does the following takes a service's place in a run (a worked example in
+one file, importing nothing of this project: `examples/external_planner/planner.py`; it is
+run in `tests/test_methods.py`). Start the run with
+`cosim run SCENARIO --external NAME --port PORT --run-id ID --secret-file FILE`: it starts
+the other services, creates FILE if it is missing, and waits `orchestrator.startup_timeout_s`
+for NAME.
+
+1. **The secret.** FILE holds one line of 64 hex digits (32 bytes). Refuse a file that its
+   group or others may read or write (`mode & 0o077`), as the built-in services do.
+2. **The session.** A Zenoh 1.x client connected to `tcp/127.0.0.1:PORT` only, multicast
+   scouting off, logged in with usrpwd: user `{p.TRANSPORT_USER}`, password the hex digest of
+   BLAKE2b (digest size 24, keyed with the secret) of the bytes `cosim zenoh usrpwd`
+   (Zenoh configuration keys `transport/auth/usrpwd/user` and `.../password`).
+3. **Keys and tags.** Every key is `{p.ROOT}/ID/<topic>`. Every sample carries as its
+   attachment the 16-byte BLAKE2b tag keyed with the secret (digest size 16, not a cut
+   longer digest) over: the length of the full key in UTF-8 as 2 bytes big-endian, the key,
+   the payload. Check it on every sample you take, and never publish the same payload
+   twice on one key (receivers drop a tag they have seen recently).
+4. **The scenario.** Query `{p.ROOT}/ID/{p.CONFIG}` (target all, no consolidation, so a
+   stranger's queryable cannot hide the orchestrator's) and take the reply whose tag is
+   right: its payload is the msgpack map of the resolved scenario (the keys of
+   docs/scenarios.md, plus `name`, `dt_s`, `max_duration_s`, `seed`), not a protocol
+   message (no header).
+5. **Joining.** Subscribe to the topics the service reads (the table above) and to
+   `{p.SHUTDOWN}` and `{p.HEARTBEAT}`; declare the liveliness token `{p.ROOT}/ID/alive/NAME`;
+   then publish `NAME/ready` (header step 0, `t_s` 0.0; body `service` = NAME, `pid`). Only
+   after the subscriptions exist: the first tick follows at once.
+6. **Each step k.** When a reaction's inputs for k are in, publish its outputs with the
+   header `v` = {p.PROTOCOL_VERSION}, `step` = k and the `t_s` of its inputs, then `NAME/bus/stats`
+   for k: the orchestrator waits for every output of the step, stats included, and ends the
+   run if one does not come within `orchestrator.step_timeout_s`; outside real-time mode it
+   refuses an answer for another step than the current one.
+7. **Leaving.** On an authenticated `{p.SHUTDOWN}` (its header says step 0 whatever the
+   step), or after {p.HEARTBEAT_SILENCE_S:g} s spent waiting without a heartbeat whose `seq` is newer than the
+   last one seen.
+
+Types are strict: an integer field takes an integer (not `0.0`), a boolean is not a
+number, and map keys are strings. A planner keeps the rate step limit
+(`channel.rate_accel_max_Mbps2`) itself: the world clamps the speed and turn-rate steps and
+the rate sent, not the rate commanded. A planner's plan may have one stage; the safety
+filter's real-time fallback uses the plan's second input when there is one. The run's
+summary and trace metadata name the services it did not start (`external_services`);
+its `method` is still the scenario's `planner.method`.
 
 ## Fields
 Units are in the field names. Ranges are what `decode` accepts.

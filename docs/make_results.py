@@ -354,9 +354,10 @@ def matched_lines(table: list[dict], scenario_file: Path) -> tuple[list[str], di
     return pareto.format_matched_markdown(m, METHOD_NAMES).strip("\n").split("\n"), m
 
 
-def against_fixed_rate(tables: list[tuple[list[dict], Path]]) -> list[str]:
+def against_fixed_rate(tables: list[tuple[list[dict], Path]]) -> tuple[list[str], str]:
     """energy_nmpc against the best fixed-rate plan arriving no later than the proposed run
-    (issue 33's target), paired by (scenario, seed), from `compare --matched` tables."""
+    (issue 33's target), paired by (scenario, seed), from `compare --matched` tables: the
+    lines, and a sentence for the README."""
     from orchestrator.scenario import load_scenario
     diffs = {"energy_at_arrival_J": [], "energy_at_delivery_J": []}
     late, own_e, fixed_e, prop_e = 0, [], [], []
@@ -380,13 +381,16 @@ def against_fixed_rate(tables: list[tuple[list[dict], Path]]) -> list[str]:
     verdict = ("met" if at_delivery.ci_high < 0 else
                "not met: the paired interval is not below 0" if at_delivery.mean < 0 else
                f"not met, by {f(at_delivery.mean)} J ({f(100.0 * at_delivery.mean / est(fixed_e).mean)} %)")
+    short = (f"energy_nmpc {f(est(own_e).mean)} J against the best fixed-rate plan arriving no "
+             f"later {f(est(fixed_e).mean)} J and the proposed method {f(est(prop_e).mean)} J "
+             f"({at_delivery.n} paired runs; difference {interval(at_delivery, unit=' J')})")
     return [f"- Against the best fixed-rate plan arriving no later (`--matched`, {at_delivery.n} "
             f"paired runs{f'; {late} more where no energy_nmpc run arrived in time' if late else ''}): "
             f"at the proposed arrival and delivery energy_nmpc spends {mci(own_e)} J, the best "
             f"fixed-rate plan {mci(fixed_e)} J (the proposed method {mci(prop_e)} J); energy_nmpc "
             f"minus fixed-rate {interval(at_delivery, unit=' J')} (at the arrival alone "
             f"{interval(at_arrival, unit=' J')}), below it in {below} of {at_delivery.n}. "
-            f"Target (below, mean over the seeds with a paired interval): {verdict}."]
+            f"Target (below, mean over the seeds with a paired interval): {verdict}."], short
 
 
 def break_even_text(table: list[dict]) -> str:
@@ -830,6 +834,8 @@ def build(root: Path) -> tuple[str, str]:
                                    load_sweep(root, "psi-scenario2"))]
     section("The paper's behaviours, checked on traces", behaviour_body)
 
+    energy_bullets: list[str] = []   # the README's sentences on energy_nmpc
+
     def energy_body():
         """energy_nmpc (beyond the paper): its own compare against the proposed method, and
         its front beside the references' fronts of the section above."""
@@ -886,8 +892,10 @@ def build(root: Path) -> tuple[str, str]:
                              f"best fixed-rate plan arriving no later ({f(own['mean'])} against "
                              f"{f(fixed.get('mean', math.nan))} J; target: below)."]
             try:
-                body += ["", *against_fixed_rate([(load_front(root, f"energy-matched-{key}"),
-                                                  Path(f"scenarios/{key}.toml"))])]
+                lines, short = against_fixed_rate([(load_front(root, f"energy-matched-{key}"),
+                                                    Path(f"scenarios/{key}.toml"))])
+                body += ["", *lines]
+                energy_bullets.append(f"{key}, at the proposed method's arrival and delivery: {short}.")
             except Missing as exc:
                 missing.append(f"energy_nmpc against the best fixed rate: {exc}")
             body.append("")
@@ -913,10 +921,12 @@ def build(root: Path) -> tuple[str, str]:
                                      key=lambda path: int(path.stem.split("-")[1]))
                   if (random_root / path.stem / "pareto.csv").exists()]
         if tables:
+            lines, short = against_fixed_rate(tables)
             body += [f"**The random family** ({len(tables)} scenarios of "
                      "`experiments/random_scenario.py`, scenario k at seed k; for each, `cosim "
                      "compare random-k.toml --seeds k --matched --methods proposed best_fixed_rate "
-                     "energy_nmpc`):", "", *against_fixed_rate(tables), ""]
+                     "energy_nmpc`):", "", *lines, ""]
+            energy_bullets.append(f"the random family ({len(tables)} scenarios), the same: {short}.")
         else:
             missing.append("energy_nmpc on the random family: energy-matched-random")
         return body
@@ -936,12 +946,12 @@ def build(root: Path) -> tuple[str, str]:
             doc += ["These runs are of the `quick` profile: fewer seeds, and sections left out "
                     "(listed below; `PROFILE=full` runs them all).", ""]
         doc += [*[f"- {m}" for m in missing], ""]
-    readme = readme_block(compares, fronts, matched, priced, measured_at)
+    readme = readme_block(compares, fronts, matched, priced, measured_at, energy_bullets)
     return "\n".join(doc).rstrip() + "\n", readme
 
 
 def readme_block(compares: dict, fronts: dict, matched: dict, priced: dict,
-                 measured_at: str) -> str:
+                 measured_at: str, energy_bullets: list[str] = ()) -> str:
     def seeds_of(sets: dict, runs_of) -> str:
         return ", ".join(f"{key} seeds {seed_range(runs_of(data))}" for key, data in sets.items())
 
@@ -992,6 +1002,9 @@ def readme_block(compares: dict, fronts: dict, matched: dict, priced: dict,
         bullets.append(f"{key} at {IDLE_W:g} W of idle power: the proposed method is "
                        f"{cheaper_or_dearer(e, 'the best fixed-rate plan')}, which then arrives after "
                        f"{f(est([r['duration_s'] for r in ok_runs(data, 'best_fixed_rate')]).mean)} s.")
+    if energy_bullets:   # docs/results.md, "energy_nmpc"
+        bullets.append("Beyond the paper, `energy_nmpc` (opt-in): " + " ".join(
+            b[0].upper() + b[1:] for b in energy_bullets))
     lines += [f"- {b}" for b in bullets] + ["", RESULTS_END]
     return "\n".join(lines)
 

@@ -212,6 +212,8 @@ class Lockstep:
         self.live = None
         # Written into summary.json with the run's figures (a batch's run key), in one write.
         self.summary_fields = dict(summary_fields or {})
+        if self.external:   # which services this run did not start (and so cannot vouch for)
+            self.summary_fields.setdefault("external_services", list(self.external))
         # The run's secret: every message of the run carries a tag made with it
         # (services/protocol.py, "authenticity"). Spawned services get it on stdin; services
         # started by hand read ``secret_file`` (created, mode 600, if it does not exist).
@@ -401,7 +403,8 @@ class Lockstep:
                       "connection, Foxglove WebSocket)", file=sys.stderr, flush=True)
             with self._trace_section():
                 recorder = Recorder(trace_path, self.run_id, self.scenario_text, sc.to_dict(),
-                                    {"endpoint": endpoint, "command": " ".join(sys.argv)}, scenario=sc,
+                                    {"endpoint": endpoint, "command": " ".join(sys.argv),
+                                     "external_services": ",".join(self.external)}, scenario=sc,
                                     live=self.live)
                 self._recorder = recorder
             if self.spawn_services:

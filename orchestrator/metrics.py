@@ -308,7 +308,9 @@ def format_summary(s: dict) -> str:
     goal = "reached the goal" if s["reached_goal"] else "did NOT reach the goal"
     lines = [
         f"{s['scenario']} / {s['method']} / seed {s['seed']} ({s['power_policy']} power policy): "
-        f"{goal} in {s['duration_s']:.1f} s ({s['steps']} steps)",
+        f"{goal} in {s['duration_s']:.1f} s ({s['steps']} steps)"
+        + ("; the planner was an external process (the scenario's planner.method did not run)"
+           if "planner" in s.get("external_services", ()) else ""),
         f"  energy   total {s['total_energy_J']:.1f} J = motion {s['motion_energy_J']:.1f} J "
         f"+ communication {s['comm_energy_J']:.3g} J"
         + (f" + idle {s['idle_energy_J']:.1f} J" if s.get("idle_energy_J") else "")

@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -132,3 +133,51 @@ def test_the_installed_example_plugin_appears_and_compares_like_a_built_in(tmp_p
     assert summary["method_source"]["source"] == "entry point"
     assert summary["method_source"]["package"] == "straight-planner"
     assert "| proposed | straight_line |" in (out / "compare.md").read_text()
+
+
+def test_the_external_planner_imports_nothing_of_the_project():
+    """examples/external_planner/planner.py speaks the protocol with the standard library,
+    zenoh and msgpack only."""
+    import ast
+    tree = ast.parse((REPO / "examples" / "external_planner" / "planner.py").read_text())
+    imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                for alias in node.names}
+    imported |= {node.module.split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and node.module and node.level == 0}
+    assert imported - {"__future__"} <= set(sys.stdlib_module_names) | {"zenoh", "msgpack"}
+
+
+def test_the_external_planner_reaches_the_goal_beside_the_runs_own_services(tmp_path, no_leftover_processes):
+    """`cosim run --external planner` and examples/external_planner/planner.py, started as the
+    README says, from a folder outside the repository: the run reaches the goal in Scenario 1
+    and records that its planner was an external process."""
+    from orchestrator.lockstep import free_port
+    port, secret, out = free_port(), tmp_path / "run.secret", tmp_path / "out"
+    run = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(SCENARIOS / "scenario1.toml"),
+                            "--seed", "1", "--external", "planner", "--port", str(port),
+                            "--run-id", "external-planner", "--secret-file", str(secret),
+                            "--out", str(out)], cwd=tmp_path, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    planner = None
+    try:
+        deadline = time.monotonic() + 60
+        while not secret.exists():   # the orchestrator writes it before it waits for the planner
+            assert run.poll() is None and time.monotonic() < deadline, run.communicate()[1][-2000:]
+            time.sleep(0.1)
+        planner = subprocess.Popen([sys.executable, str(REPO / "examples" / "external_planner" / "planner.py"),
+                                    "--run-id", "external-planner", "--endpoint", f"tcp/127.0.0.1:{port}",
+                                    "--secret-file", str(secret)], cwd=tmp_path,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        stdout, stderr = run.communicate(timeout=300)
+        assert run.returncode == 0, stderr[-3000:]
+        assert planner.wait(timeout=20) == 0, planner.communicate()[0][-2000:]
+    finally:
+        for proc in (run, planner):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reached_goal"] and summary["collisions"] == 0
+    assert summary["external_services"] == ["planner"]
+    assert "the planner was an external process" in stdout
+    assert sorted(p.name for p in (out / "logs").iterdir()) == ["channel.log", "safety.log", "world.log"]
