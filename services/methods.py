@@ -43,7 +43,7 @@ ENTRY_POINT_GROUP = "mmwave_cosim.methods"
 ROLES = ("proposed", "baseline", "reference", "candidate")
 DEFAULT_COMPARE_ROLES = ("proposed", "baseline", "reference")
 #: Colours of plugins without their own, distinct from the built-ins' on the figures' maps.
-PLUGIN_COLOURS = ("#ffffff", "#9e9eff", "#ff9e9e", "#7fffd4", "#f4a460", "#dda0dd")
+PLUGIN_COLOURS = ("#ffffff", "#4169e1", "#8b4513", "#a9a9a9", "#2e8b57")
 #: "package.module:Class" as a scenario's planner.method.
 TARGET_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 #: A plugin's method name (its entry point's name).

@@ -181,3 +181,8 @@ def test_the_external_planner_reaches_the_goal_beside_the_runs_own_services(tmp_
     assert summary["external_services"] == ["planner"]
     assert "the planner was an external process" in stdout
     assert sorted(p.name for p in (out / "logs").iterdir()) == ["channel.log", "safety.log", "world.log"]
+
+
+def test_a_plugin_without_a_colour_gets_one_no_built_in_has():
+    built_in = {methods.method(m).colour for m in METHODS}
+    assert not built_in & set(methods.PLUGIN_COLOURS)
