@@ -77,6 +77,7 @@ from orchestrator import metrics  # noqa: E402
 from orchestrator.recorder import read_messages, read_metadata  # noqa: E402
 from services import methods as planner_methods  # noqa: E402
 from services import protocol as p  # noqa: E402
+from services.channel import physics  # noqa: E402
 from services.settings import ChannelSettings, Scenario  # noqa: E402
 
 # Labels and colours of every method, plugins' included (services/methods.py: the built-ins'
@@ -93,45 +94,15 @@ CNR_CMAP = "viridis"
 
 # ----------------------------------------------------------------------------- the channel map
 
-def los_grid(xs: np.ndarray, ys: np.ndarray, bs: tuple[float, float],
-             centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """LOS (True) at every point (xs, ys) against the base station ``bs``.
-
-    The same test as ``services.channel.model.line_of_sight`` (NLOS when the segment
-    point-BS comes closer than an obstacle's radius to its centre, the projection clamped
-    to the segment, a zero-length segment measured to its end point), reimplemented with
-    numpy broadcasting over (points x obstacles): the scalar function would take
-    GRID_N^2 x obstacles Python calls per snapshot (~10^5 on the 150 x 150 grid, a dozen
-    snapshots per figure), i.e. seconds per figure instead of milliseconds. tests/test_plots.py checks the two against each other on random points.
-    Obstacles with a NaN position (absent at that step) never block.
-    """
-    xs = np.asarray(xs, dtype=float)
-    ys = np.asarray(ys, dtype=float)
-    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
-    radii = np.asarray(radii, dtype=float).reshape(-1)
-    if centres.shape[0] == 0:
-        return np.ones(np.broadcast(xs, ys).shape, dtype=bool)
-    ax, ay = xs[..., None], ys[..., None]                 # segment start: the point
-    abx, aby = bs[0] - ax, bs[1] - ay                     # segment direction: to the BS
-    length2 = abx * abx + aby * aby
-    cx, cy = centres[:, 0], centres[:, 1]
-    degenerate = length2 <= 0.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = ((cx - ax) * abx + (cy - ay) * aby) / np.where(degenerate, 1.0, length2)
-    s = np.where(degenerate, 0.0, np.clip(s, 0.0, 1.0))
-    dist = np.hypot(cx - (ax + s * abx), cy - (ay + s * aby))
-    with np.errstate(invalid="ignore"):
-        blocked = (dist < radii).any(axis=-1)            # NaN < r is False: no block
-    return ~blocked
+# The LOS test and the expected CNR over grids of points (services/channel/physics.py).
+los_grid = physics.los_grid
 
 
 def expected_cnr_dB(xs: np.ndarray, ys: np.ndarray, los: np.ndarray,
                     bs: tuple[float, float], ch: ChannelSettings) -> np.ndarray:
     """Expected CNR (path loss, no fading), vectorised ``cnr_dB(path_gain_dB(d, los), 0)``."""
-    d = np.maximum(np.hypot(np.asarray(xs) - bs[0], np.asarray(ys) - bs[1]), ch.min_distance_m)
-    gain = np.where(los, ch.los_C_dB - 10.0 * ch.los_eta * np.log10(d),
-                    ch.nlos_C_dB - 10.0 * ch.nlos_eta * np.log10(d))
-    return gain - ch.noise_dBm
+    d = np.hypot(np.asarray(xs) - bs[0], np.asarray(ys) - bs[1])
+    return physics.path_gain_dB_array(d, los, ch) - ch.noise_dBm
 
 
 def cnr_map(scenario: Scenario, obstacles_xy: np.ndarray, radii: np.ndarray,

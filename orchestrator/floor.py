@@ -35,7 +35,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from services import streams
-from services.channel.model import rician_power_gain
+from services.channel import physics
+from services.channel.physics import rician_power_gain
 from services.settings import Scenario
 
 
@@ -120,8 +121,7 @@ def best_cnr_linear(sc: Scenario) -> float:
     sx, sy = sc.robot.start[:2]
     reach = _speed_cap(sc) * sc.max_duration_s
     d = max(ch.min_distance_m, math.hypot(sx - bs[0], sy - bs[1]) - reach)
-    gain_dB = max(ch.los_C_dB - 10.0 * ch.los_eta * math.log10(d),
-                  ch.nlos_C_dB - 10.0 * ch.nlos_eta * math.log10(d))
+    gain_dB = physics.best_path_gain_dB(d, ch)
     if sc.max_steps > EXACT_STEPS:   # too many draws to read: the fading is left unbounded
         return math.inf
     fading = 0.0
@@ -164,7 +164,7 @@ def energy_floor(sc: Scenario, lost_Mb: float = 0.0, arrival_s: float | None = N
     must_send_Mb = np.maximum(sc.buffer.initial_Mb + sc.buffer.psi_Mbps * early * dt
                               - sc.buffer.max_Mb - lost_Mb, 0.0)
     ch = sc.channel
-    per_Mb = (math.log(5.0 * ch.p_ber) / -1.5) * math.log(2.0) / (ch.bandwidth_MHz * gamma)
+    per_Mb = physics.energy_per_Mb_at_low_rate(gamma, ch)
     comm = per_Mb * must_send_Mb
     total = rolling + kinetic + idle + comm
     i = int(np.argmin(total))

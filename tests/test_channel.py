@@ -104,3 +104,32 @@ def test_link_uses_true_geometry():
     assert not blocked.los and clear.los
     assert blocked.fading_dB != clear.fading_dB  # same draws, different K
     assert blocked.cnr_dB == pytest.approx(blocked.path_gain_dB + blocked.fading_dB + 85.0)
+
+
+def test_the_array_and_casadi_forms_of_the_physics_agree_with_the_scalar_one():
+    """services/channel/physics.py: what the fixed-rate search, the plots and the NMPC use
+    against what the channel service uses."""
+    import casadi as ca
+
+    from services.channel import physics
+    rng = np.random.default_rng(7)
+    d = rng.uniform(0.0, 30.0, 100)
+    los = rng.uniform(size=100) < 0.5
+    gains = physics.path_gain_dB_array(d, los, CH)
+    assert np.allclose(gains, [cm.path_gain_dB(di, li, CH) for di, li in zip(d, los)], rtol=0, atol=1e-12)
+    log10_d = ca.SX.sym("l")
+    los_f = ca.Function("los", [log10_d], list(physics.cnr_dB_of_log10_distance(log10_d, CH)))
+    for di in d[:10]:
+        dd = max(di, CH.min_distance_m)
+        los_dB, nlos_dB = (float(v) for v in los_f(math.log10(dd)))
+        assert los_dB == pytest.approx(cm.cnr_dB(cm.path_gain_dB(dd, True, CH), 0.0, CH), abs=1e-9)
+        assert nlos_dB == pytest.approx(cm.cnr_dB(cm.path_gain_dB(dd, False, CH), 0.0, CH), abs=1e-9)
+    rate, cnr = ca.SX.sym("r"), ca.SX.sym("c")
+    power = ca.Function("p", [rate, cnr], [physics.tx_power_W_expr(rate, cnr, CH)])
+    rate_max = ca.Function("m", [cnr], [physics.rate_max_power_Gbps_expr(cnr, CH)])
+    for r_Mbps, c_dB in zip(rng.uniform(1.0, 1200.0, 20), rng.uniform(-20.0, 60.0, 20)):
+        assert float(power(r_Mbps / 1000.0, c_dB)) == pytest.approx(cm.required_power_W(r_Mbps, c_dB, CH), rel=1e-9)
+        assert 1000.0 * float(rate_max(c_dB)) == pytest.approx(
+            cm.max_rate_for_power_Mbps(c_dB, CH.p_max_W, CH), rel=1e-9)
+    assert physics.best_path_gain_dB(5.0, CH) == max(cm.path_gain_dB(5.0, True, CH),
+                                                     cm.path_gain_dB(5.0, False, CH))

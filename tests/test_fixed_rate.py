@@ -95,7 +95,7 @@ def test_the_searchs_channel_arithmetic_is_the_channel_models():
     import math
 
     from services.channel import model as cm
-    from services.planner import fixed_rate as fr
+    from services.channel import physics
     from services.types import Obstacle  # noqa: PLC0415
     sc, _ = load_scenario(SCENARIOS / "scenario2.toml")
     rng = np.random.default_rng(3)
@@ -103,12 +103,12 @@ def test_the_searchs_channel_arithmetic_is_the_channel_models():
     ox, oy = rng.uniform(0, 10, 5), rng.uniform(0, 10, 5)
     radius = np.full(5, 0.6)
     bs = sc.base_station.position
-    blocked = fr._blocked(x, y, bs, ox, oy, radius)
+    blocked = physics.blocked_array(x, y, bs, ox, oy, radius)
     obstacles = [Obstacle(i, ox[i], oy[i], 0.0, 0.0, 0.6) for i in range(5)]
     expected = [not cm.line_of_sight(a, b, bs, obstacles) for a, b in zip(x, y)]
     assert list(blocked) == expected and 10 < sum(expected) < 190
     cnr = rng.uniform(-20, 70, 50)
-    power = fr._power_W(sc.buffer.psi_Mbps, cnr, sc)
+    power = physics.required_power_W_array(sc.buffer.psi_Mbps, cnr, sc.channel)
     for c, pw in zip(cnr, power):
         assert pw == pytest.approx(cm.required_power_W(sc.buffer.psi_Mbps, c, sc.channel), rel=1e-12)
     d = math.hypot(3.0, 4.0)

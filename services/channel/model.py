@@ -28,82 +28,14 @@ import math
 from typing import Iterable
 
 from services import streams
-from services.settings import ChannelSettings, Scenario
+# The formulas live in services/channel/physics.py; imported here by the names the
+# channel's users have always used.
+from services.channel.physics import (LN10_OVER_10, cnr_dB, line_of_sight,  # noqa: F401
+                                      max_rate_for_power_Mbps, path_gain_dB,
+                                      point_segment_distance, required_power_W,
+                                      rician_power_gain, segment_hits_disc)
+from services.settings import Scenario
 from services.types import Link, Obstacle, Pose, Transmission
-
-LN10_OVER_10 = math.log(10.0) / 10.0
-
-
-# ----------------------------------------------------------------------------- pure formulas
-
-def path_gain_dB(distance_m: float, los: bool, ch: ChannelSettings) -> float:
-    """H_PL,dB of the slope-intercept model (negative: a loss)."""
-    d = max(distance_m, ch.min_distance_m)
-    if los:
-        return ch.los_C_dB - 10.0 * ch.los_eta * math.log10(d)
-    return ch.nlos_C_dB - 10.0 * ch.nlos_eta * math.log10(d)
-
-
-def segment_hits_disc(ax: float, ay: float, bx: float, by: float,
-                      cx: float, cy: float, radius: float) -> bool:
-    """True when the segment a-b comes closer than ``radius`` to the centre c."""
-    return point_segment_distance(cx, cy, ax, ay, bx, by) < radius
-
-
-def point_segment_distance(px: float, py: float, ax: float, ay: float,
-                           bx: float, by: float) -> float:
-    abx, aby = bx - ax, by - ay
-    length2 = abx * abx + aby * aby
-    if length2 <= 0.0:
-        return math.hypot(px - ax, py - ay)
-    # Clamp the projection to the segment: an obstacle behind the robot or behind the
-    # base station does not block.
-    s = min(1.0, max(0.0, ((px - ax) * abx + (py - ay) * aby) / length2))
-    return math.hypot(px - (ax + s * abx), py - (ay + s * aby))
-
-
-def line_of_sight(x_m: float, y_m: float, bs: tuple[float, float],
-                  obstacles: Iterable[Obstacle]) -> bool:
-    return not any(segment_hits_disc(x_m, y_m, bs[0], bs[1], o.x_m, o.y_m, o.radius_m)
-                   for o in obstacles)
-
-
-def rician_power_gain(K_dB: float, phase_uniform: float, normal_re: float,
-                      normal_im: float) -> float:
-    """|h|^2 for h = sqrt(K/(K+1)) e^{j phi} + sqrt(1/(K+1)) CN(0,1).
-
-    ``phase_uniform`` in [0, 1) gives phi; ``normal_re``/``normal_im`` are standard normal
-    draws (CN(0,1) = (re + j im)/sqrt(2)). Taking the draws as arguments keeps the same
-    randomness for LOS and NLOS (K only scales it).
-    """
-    K = 10.0 ** (K_dB / 10.0)
-    phi = 2.0 * math.pi * phase_uniform
-    los_amp = math.sqrt(K / (K + 1.0))
-    scatter = math.sqrt(1.0 / (K + 1.0)) / math.sqrt(2.0)
-    re = los_amp * math.cos(phi) + scatter * normal_re
-    im = los_amp * math.sin(phi) + scatter * normal_im
-    return re * re + im * im
-
-
-def cnr_dB(path_gain: float, fading: float, ch: ChannelSettings) -> float:
-    return path_gain + fading - ch.noise_dBm
-
-
-def required_power_W(rate_Mbps: float, cnr: float, ch: ChannelSettings) -> float:
-    """P_T for rate R at CNR gamma (MQAM, target BER). Zero rate costs zero power."""
-    if rate_Mbps <= 0.0:
-        return 0.0
-    spectral_efficiency = rate_Mbps / ch.bandwidth_MHz
-    # expm1 keeps precision at small rates; exp(-gamma_dB ln10/10) avoids overflow of gamma.
-    return (math.expm1(spectral_efficiency * math.log(2.0)) * math.log(5.0 * ch.p_ber) / -1.5
-            * math.exp(-cnr * LN10_OVER_10))
-
-
-def max_rate_for_power_Mbps(cnr: float, power_W: float, ch: ChannelSettings) -> float:
-    """R^P_max(gamma): the highest rate that power_W sustains at CNR gamma."""
-    gamma = math.exp(cnr * LN10_OVER_10)
-    return ch.bandwidth_MHz * math.log2(1.0 + (-1.5 * gamma * power_W) / math.log(5.0 * ch.p_ber))
-
 
 # ----------------------------------------------------------------------------- the core
 

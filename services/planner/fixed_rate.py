@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.channel import physics
 from services.settings import Scenario
 from services.types import Command, Observation, PlannerOutput
 
@@ -114,26 +115,6 @@ class _Controller:
         w_new = np.clip(w + np.clip(w_want - w, -rb.alpha_max_radps2 * dt, rb.alpha_max_radps2 * dt),
                         -rb.omega_max_radps, rb.omega_max_radps)
         return v_new, w_new
-
-
-# The channel model of services/channel/model.py over arrays of plans (its scalar functions
-# would take ~1 s more per search); tests/test_fixed_rate.py checks that the two agree.
-
-def _blocked(x, y, bs, ox, oy, radius):
-    """(C,) NLOS: the segment robot -> BS crosses some obstacle disc (obstacles (O,))."""
-    ex, ey = x[:, None] - bs[0], y[:, None] - bs[1]          # BS -> robot
-    wx, wy = ox[None, :] - bs[0], oy[None, :] - bs[1]
-    ll = np.maximum(ex * ex + ey * ey, 1e-12)
-    t = np.clip((wx * ex + wy * ey) / ll, 0.0, 1.0)
-    return (np.hypot(wx - t * ex, wy - t * ey) < radius[None, :]).any(axis=1)
-
-
-def _power_W(rate_Mbps: float, cnr_dB: np.ndarray, sc: Scenario) -> np.ndarray:
-    ch = sc.channel
-    if rate_Mbps <= 0.0:
-        return np.zeros_like(cnr_dB)
-    return (math.expm1(rate_Mbps / ch.bandwidth_MHz * math.log(2.0)) * math.log(5.0 * ch.p_ber)
-            / -1.5 * np.exp(-cnr_dB * math.log(10.0) / 10.0))
 
 
 def arrival_cap_s(scenario: Scenario) -> float:
@@ -229,17 +210,18 @@ def search(scenario: Scenario, plans: Plans | None = None, record: bool = False,
         if len(ox):
             clearance = np.hypot(x[:, None] - ox[None, :], y[:, None] - oy[None, :]).min(axis=1)
             ok[live] &= ~active | (clearance >= keep_out)
-            los = ~_blocked(x, y, bs, ox, oy, radius)
+            los = ~physics.blocked_array(x, y, bs, ox, oy, radius)
         else:
             los = np.ones(len(live), bool)
         ok[live] &= ~active | ((x >= x_min) & (x <= x_max) & (y >= y_min) & (y <= y_max))
         done_now = active & (np.hypot(x - rb.goal[0], y - rb.goal[1]) <= rb.goal_tolerance_m)
         arrived[live[done_now]] = k
         active &= ~done_now
-        d = np.maximum(np.hypot(x - bs[0], y - bs[1]), ch.min_distance_m)
-        gain = np.where(los, ch.los_C_dB - 10.0 * ch.los_eta * np.log10(d),
-                        ch.nlos_C_dB - 10.0 * ch.nlos_eta * np.log10(d))
-        comm[live] += np.where(active, _power_W(psi, gain - ch.noise_dBm, sc) * dt, 0.0)
+        # The channel over arrays of plans (services/channel/physics.py): its scalar
+        # functions would take ~1 s more per search.
+        gain = physics.path_gain_dB_array(np.hypot(x - bs[0], y - bs[1]), los, ch)
+        comm[live] += np.where(active, physics.required_power_W_array(psi, gain - ch.noise_dBm, ch)
+                               * dt, 0.0)
         v, w = ctrl.command(sub, t, x, y, th, v, w)
         a, beta = (v - v_prev) / dt, (w - w_prev) / dt
         power = (rb.mass_kg * np.maximum(v * a, 0.0) + rb.inertia_kgm2 * np.maximum(w * beta, 0.0)

@@ -155,7 +155,8 @@ import casadi as ca
 import numpy as np
 
 from services import threads
-from services.channel.model import line_of_sight
+from services.channel import physics
+from services.channel.physics import line_of_sight
 from services.planner import solvers
 from services.planner.layout import NZ, DecisionLayout, ParameterLayout, RowLayout
 from services.settings import Scenario
@@ -627,43 +628,33 @@ class NmpcPlanner:
         return nlos_dB + visibility * (los_dB - nlos_dB)
 
     def _cnr_parts_dB(self, x, y, obstacle_centres, obstacle_params, lit=None):
-        """(LOS CNR, NLOS CNR, smooth visibility in [0, 1]) at (x, y), expected gain."""
+        """(LOS CNR, NLOS CNR, smooth visibility in [0, 1]) at (x, y), expected gain
+        (services/channel/physics.py)."""
         ch = self.scenario.channel
         bs_x, bs_y = self.scenario.base_station.position
         ex, ey = x - bs_x, y - bs_y
         d2 = ca.fmax(ex * ex + ey * ey, ch.min_distance_m ** 2)
-        log10_d = 0.5 * ca.log10(d2)
-        los_dB = ch.los_C_dB - 10.0 * ch.los_eta * log10_d - ch.noise_dBm
-        nlos_dB = ch.nlos_C_dB - 10.0 * ch.nlos_eta * log10_d - ch.noise_dBm
+        los_dB, nlos_dB = physics.cnr_dB_of_log10_distance(0.5 * ca.log10(d2), ch)
         visibility = 1.0 if lit is None else lit
         sharpness = self.scenario.planner.los_sharpness_per_m
         for (cx, cy), (radius, active) in zip(obstacle_centres, obstacle_params):
-            # Distance from the obstacle centre to the segment BS -> robot (not the line:
-            # an obstacle behind the robot or behind the BS does not block).
-            wx, wy = cx - bs_x, cy - bs_y
-            t = ca.fmin(ca.fmax((wx * ex + wy * ey) / d2, 0.0), 1.0)
-            qx, qy = wx - t * ex, wy - t * ey
-            dist = ca.sqrt(qx * qx + qy * qy + _SEGMENT_EPS_M ** 2)
-            blocked = 0.5 * (1.0 + ca.tanh(0.5 * sharpness * (radius - dist)))
+            # The distance from the obstacle centre to the segment BS -> robot (not the
+            # line: an obstacle behind the robot or behind the BS does not block).
+            blocked = physics.smooth_blocking(ex, ey, d2, cx - bs_x, cy - bs_y, radius,
+                                              sharpness, _SEGMENT_EPS_M)
             visibility = visibility * (1.0 - active * blocked)
         return los_dB, nlos_dB, visibility
 
     def _power_constants(self):
         ch = self.scenario.channel
-        # c = ln(5 p_BER) / (-1.5) > 0, so P_T = (2^(R/B) - 1) c / gamma.
-        c = math.log(5.0 * ch.p_ber) / -1.5
-        bandwidth_GHz = ch.bandwidth_MHz / 1000.0
-        return c, bandwidth_GHz
+        # c > 0 of P_T = (2^(R/B) - 1) c / gamma, and B in GHz (the NLP's rates are Gbps).
+        return physics.mqam_constant(ch), ch.bandwidth_MHz / 1000.0
 
     def _tx_power_W(self, rate_Gbps, cnr_dB):
-        c, bandwidth_GHz = self._power_constants()
-        return ca.expm1(_LN2 * rate_Gbps / bandwidth_GHz) * c * ca.exp(-_LN10_OVER_10 * cnr_dB)
+        return physics.tx_power_W_expr(rate_Gbps, cnr_dB, self.scenario.channel)
 
     def _rate_max_power_Gbps(self, cnr_dB):
-        c, bandwidth_GHz = self._power_constants()
-        s = _LN10_OVER_10 * cnr_dB + math.log(self.scenario.channel.p_max_W / c)
-        # softplus(s) = log(1 + e^s); s stays below ~30 here, so e^s cannot overflow.
-        return bandwidth_GHz / _LN2 * ca.log1p(ca.exp(s))
+        return physics.rate_max_power_Gbps_expr(cnr_dB, self.scenario.channel)
 
     # ------------------------------------------------------------------ NLP
     def _build_nlp(self) -> None:
