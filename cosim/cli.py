@@ -424,9 +424,11 @@ def _run_front(args, seeds, out: Path, overrides, results, name: str) -> dict | 
 
 def cmd_methods(args) -> int:
     """`cosim methods`: what planner.method / --methods accept, and where each comes from."""
-    registered = methods.methods()
+    from services.channel import plugins as channel_plugins
+    registered, channels = methods.methods(), channel_plugins.channels()
     if args.json:
-        print(json.dumps([m.as_dict() for m in registered.values()], indent=2))
+        print(json.dumps({"methods": [m.as_dict() for m in registered.values()],
+                          "channels": [c.as_dict() for c in channels.values()]}, indent=2))
         return EXIT_OK
     width = max(len(n) for n in registered)
     for name, m in registered.items():
@@ -436,8 +438,16 @@ def cmd_methods(args) -> int:
         print(f"{name:{width}s}  {m.role:9s}  {m.label}: {m.description}  [{where}]{default}")
         if m.error:
             print(f"{'':{width}s}  cannot be used: {m.error}")
-    print(f"\nplugins: entry points of the group {methods.ENTRY_POINT_GROUP!r}, or "
-          "planner.method = 'package.module:Class' (docs/extending.md)")
+    print("\nchannel models (channel.kind):")
+    for name, c in channels.items():
+        where = "built-in" if c.source == "built-in" else f"{c.source} {c.package} {c.version}".rstrip()
+        model = "" if c.paper_prediction else " (the planners do not predict with it)"
+        print(f"{name:{width}s}  {c.description}{model}  [{where}]")
+        if c.error:
+            print(f"{'':{width}s}  cannot be used: {c.error}")
+    print(f"\nplugins: entry points of the groups {methods.ENTRY_POINT_GROUP!r} and "
+          f"{channel_plugins.ENTRY_POINT_GROUP!r}, or planner.method / channel.kind = "
+          "'package.module:Class' (docs/extending.md)")
     return EXIT_OK
 
 
@@ -708,8 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     mt = sub.add_parser("methods", help="the planner methods: built-in and plugins, with their roles",
                         description="List every planner method that planner.method and --methods "
-                                    "accept: the built-in ones and those of installed plugins "
-                                    f"(entry points of the group {methods.ENTRY_POINT_GROUP!r}), "
+                                    "accept, and every channel model of channel.kind: the built-in "
+                                    "ones and those of installed plugins (entry points of the groups "
+                                    f"{methods.ENTRY_POINT_GROUP!r} and 'mmwave_cosim.channels'), "
                                     "with role, label, description and where each comes from. A "
                                     "default compare runs the roles proposed, baseline and reference.")
     mt.add_argument("--json", action="store_true", help="as JSON (one object per method)")

@@ -45,6 +45,7 @@ import numpy as np
 
 from orchestrator.floor import best_cnr_linear, energy_floor
 from services import methods
+from services.channel import plugins as channel_plugins
 from services import protocol as p
 from services.channel.model import cnr_dB, path_gain_dB, required_power_W
 from services.settings import Scenario
@@ -231,6 +232,9 @@ class SummaryBuilder:
             "scenario": sc.name,
             "method": sc.planner.method,
             "method_source": methods.record(sc.planner.method),
+            # The built-in planners predict with the paper's expected channel whatever the
+            # channel is: whether that is this channel's model (services/channel/plugins.py).
+            "channel_source": channel_plugins.record(ch.kind),
             "seed": sc.seed,
             "power_policy": ch.power_policy,
             "safety_enabled": sc.safety.enabled,
@@ -310,7 +314,10 @@ def format_summary(s: dict) -> str:
         f"{s['scenario']} / {s['method']} / seed {s['seed']} ({s['power_policy']} power policy): "
         f"{goal} in {s['duration_s']:.1f} s ({s['steps']} steps)"
         + ("; the planner was an external process (the scenario's planner.method did not run)"
-           if "planner" in s.get("external_services", ()) else ""),
+           if "planner" in s.get("external_services", ()) else "")
+        + (f"; channel '{s['channel_source']['name']}', which the planners' prediction (the "
+           "paper's expected channel) does not model"
+           if s.get("channel_source") and not s["channel_source"]["paper_prediction"] else ""),
         f"  energy   total {s['total_energy_J']:.1f} J = motion {s['motion_energy_J']:.1f} J "
         f"+ communication {s['comm_energy_J']:.3g} J"
         + (f" + idle {s['idle_energy_J']:.1f} J" if s.get("idle_energy_J") else "")

@@ -146,17 +146,34 @@ def _plugin_info(name: str, target: str, source: str, package: str, version: str
                    description=str(getattr(cls, "description", doc[0] if doc else ""))[:200])
 
 
+def entry_points(group: str) -> list[tuple[importlib.metadata.EntryPoint, str, str]]:
+    """The installed entry points of ``group`` by name, each with its distribution's name
+    and version (also services/channel/plugins.py's)."""
+    out = []
+    for ep in sorted(importlib.metadata.entry_points(group=group), key=lambda e: e.name):
+        dist = getattr(ep, "dist", None)
+        out.append((ep, dist.metadata["Name"] if dist is not None else "?",
+                    dist.version if dist is not None else ""))
+    return out
+
+
+def standard_library_problem(target: str) -> str | None:
+    """Why a scenario may not name ``target`` ('package.module:Class'): a scenario file is
+    input from anyone, and naming a module makes the run import it, so at least none of the
+    standard library's (some act when imported)."""
+    top = target.partition(":")[0].split(".")[0]
+    if top in sys.stdlib_module_names or top.startswith("_"):
+        return f"{top!r} is a standard-library module, not a plugin package"
+    return None
+
+
 @functools.cache
 def methods() -> dict[str, MethodInfo]:
     """Every registered method by name: the built-ins, then the entry points' (sorted by
     name). An entry point that reuses a built-in's name or is not a valid name is listed
     under an error, and the built-in stays."""
     out = {m.name: m for m in BUILT_INS}
-    found = sorted(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)
-    for ep in found:
-        dist = getattr(ep, "dist", None)
-        package = dist.metadata["Name"] if dist is not None else "?"
-        version = dist.version if dist is not None else ""
+    for ep, package, version in entry_points(ENTRY_POINT_GROUP):
         info = _plugin_info(ep.name, ep.value, "entry point", package, version)
         if ep.name in out or not NAME_RE.match(ep.name):
             why = ("a built-in method's name" if ep.name in BUILT_IN_NAMES
@@ -180,10 +197,9 @@ def method(name: str) -> MethodInfo:
         raise UnknownMethod(name, known[name].error)
     if len(name) <= 200 and TARGET_RE.match(name):
         top = name.partition(":")[0].split(".")[0]
-        if top in sys.stdlib_module_names or top.startswith("_"):
-            # A scenario file is input from anyone: naming a module makes the run import
-            # it, so at least none of the standard library's (some act when imported).
-            raise UnknownMethod(name, f"{top!r} is a standard-library module, not a planner package")
+        refused = standard_library_problem(name)
+        if refused:
+            raise UnknownMethod(name, refused)
         info = _plugin_info(name, name, "scenario", top, _version_of(top))
         if info.error:
             raise UnknownMethod(name, info.error)

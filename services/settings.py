@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services import methods, protocol
+from services.channel import plugins as channel_plugins
 
 #: Every position in a scenario (start, goal, workspace, base station, obstacles) lies
 #: within +-SITE_LIMIT_M: a 28 GHz small cell spans metres to hundreds of metres, and this
@@ -167,8 +168,10 @@ class ChannelSettings:
     stays in force either way.
     """
     kind: str = _f("model", "channel source: 'model' (path loss + Rician fading) or 'trace' "
-                            "(a measured channel from channel.trace, docs/traces.md)",
-                   choices=("model", "trace"))
+                            "(a measured channel from channel.trace, docs/traces.md), or a "
+                            "plugin's channel model (an entry point's name, `cosim methods`) "
+                            "or 'package.module:Class' (docs/extending.md)",
+                   check=lambda kind: channel_plugins.problem(kind))
     trace: str = _f("", "trace file when kind = 'trace': a CSV of docs/traces.md or a run's "
                         "trace.mcap; a relative path is relative to the scenario file's "
                         "directory (made absolute when the scenario is loaded)")

@@ -98,7 +98,7 @@ def test_a_broken_plugin_is_listed_with_its_error_and_cannot_run(tmp_path):
         f"[{methods.ENTRY_POINT_GROUP}]\nbroken = not_installed_module:Planner\n"
         "proposed = not_installed_module:Planner\n")
     env = _env(tmp_path / "site")
-    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)}
+    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)["methods"]}
     assert "cannot import not_installed_module" in listed["broken"]["error"]
     assert listed["proposed"]["source"] == "built-in"          # a plugin cannot replace a built-in
     assert "a built-in method's name" in listed["proposed (broken-plugin)"]["error"]
@@ -117,7 +117,7 @@ def test_the_installed_example_plugin_appears_and_compares_like_a_built_in(tmp_p
                          timeout=300)
     assert pip.returncode == 0, pip.stderr[-2000:]
     env = _env(site)
-    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)}
+    listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)["methods"]}
     assert listed["straight_line"]["source"] == "entry point"
     assert (listed["straight_line"]["package"], listed["straight_line"]["version"]) == ("straight-planner", "0.1.0")
     assert listed["straight_line"]["label"] == "straight line" and "error" not in listed["straight_line"]
@@ -186,3 +186,33 @@ def test_the_external_planner_reaches_the_goal_beside_the_runs_own_services(tmp_
 def test_a_plugin_without_a_colour_gets_one_no_built_in_has():
     built_in = {methods.method(m).colour for m in METHODS}
     assert not built_in & set(methods.PLUGIN_COLOURS)
+
+
+def test_a_channel_model_plugin_is_chosen_by_the_scenario_and_recorded(tmp_path, no_leftover_processes):
+    """examples/custom_channel installed with pip: channel.kind = 'gilbert_elliott' runs, the
+    chain blocks the link beyond the people's shadows, and the summary says that the
+    planners' prediction does not model this channel."""
+    site = tmp_path / "site"
+    copy = tmp_path / "custom_channel"
+    shutil.copytree(REPO / "examples" / "custom_channel", copy,
+                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target",
+                          str(site), str(copy)], capture_output=True, text=True, timeout=300)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    env = _env(site)
+    listed = {c["name"]: c for c in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)["channels"]}
+    assert listed["gilbert_elliott"]["source"] == "entry point" and not listed["gilbert_elliott"]["paper_prediction"]
+    summaries = {}
+    for kind in ("model", "gilbert_elliott"):
+        out = tmp_path / kind
+        proc = _cosim("run", SCENARIOS / "scenario2.toml", "--seed", "1", "--set", f"channel.kind={kind}",
+                      "--out", out, env=env, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        summaries[kind] = json.loads((out / "summary.json").read_text())
+    mine = summaries["gilbert_elliott"]
+    assert mine["reached_goal"] and mine["channel_source"]["package"] == "gilbert-channel"
+    assert mine["nlos_steps"] > summaries["model"]["nlos_steps"]
+    assert summaries["model"]["channel_source"]["paper_prediction"]
+    proc = _cosim("run", SCENARIOS / "scenario2.toml", "--set", "channel.kind=no_such_channel",
+                  "--out", tmp_path / "x", env=env, timeout=60)
+    assert proc.returncode == 2 and "'gilbert_elliott'" in proc.stderr

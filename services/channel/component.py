@@ -1,8 +1,8 @@
 """Channel service: the link at the robot's true position, then the transmission.
 
 ``channel.kind`` chooses the core: "model" (services/channel/model.py: path loss and Rician
-fading) or "trace" (services/channel/trace.py: a measured channel, docs/traces.md). Both
-publish the same keys and fields.
+fading), "trace" (services/channel/trace.py: a measured channel, docs/traces.md) or a
+plugin's (services/channel/plugins.py). All publish the same keys and fields.
 
 Reads:  world/state (k); channel/link (k) and safety/command (k) for the transmission
 Writes: channel/link (k), channel/tx (k)
@@ -11,8 +11,7 @@ Writes: channel/link (k), channel/tx (k)
 from __future__ import annotations
 
 from services import protocol as p
-from services.channel.model import ChannelModel
-from services.channel.trace import TraceChannel
+from services.channel import plugins
 from services.component import Component, Reaction
 from services.settings import Scenario
 
@@ -27,8 +26,8 @@ class ChannelComponent(Component):
     )
 
     def __init__(self, scenario: Scenario):
-        trace = scenario.channel.kind == "trace"
-        self.model = TraceChannel(scenario) if trace else ChannelModel(scenario)
+        # channel.kind names the core: built-in or a plugin (services/channel/plugins.py).
+        self.model = plugins.channel(scenario.channel.kind).create(scenario)
 
     def on_state(self, step: int, inputs: dict) -> dict:
         obs = p.observation_of(inputs[p.WORLD_STATE])
