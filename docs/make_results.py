@@ -844,6 +844,13 @@ def build(root: Path) -> tuple[str, str]:
                 "arrival target as its time knob (by default the proposed run's arrival). Opt-in: "
                 "a default compare does not run it. Its proposed runs below are checked to equal those "
                 "above, energy for energy (the script stops otherwise).", ""]
+        try:
+            own = sorted({r.get("code_version") or "?" for key in ("scenario1", "scenario2")
+                          for r in load_compare(root, f"energy-{key}")["runs"]})
+            body += [f"Its runs are of code version {', '.join(own)} (summary.json "
+                     "`code_version`; the proposed runs' messages are the same as above).", ""]
+        except Missing:
+            pass
         for key in ("scenario1", "scenario2"):
             data = load_compare(root, f"energy-{key}")
             seeds = sorted({r["seed"] for r in ok_runs(data, "proposed")})
@@ -909,7 +916,7 @@ def build(root: Path) -> tuple[str, str]:
             body += ["**The paper's behaviours on energy_nmpc's traces** (the proposed method's "
                      "claims and criteria of \"The paper's behaviours\" above; the psi rows from `cosim "
                      "sweep scenarios/scenario2.toml --grid buffer.psi_Mbps=100,1000 --methods "
-                     "energy_nmpc --seeds 1-5`):", "",
+                     f"energy_nmpc --seeds {seed_range(psi_runs) if psi_runs else '...'}`):", "",
                      "| the paper's claim, of energy_nmpc | measured |", "|---|---|",
                      *method_behaviour_rows("energy_nmpc", energy_compares["scenario1"],
                                             energy_compares["scenario2"], psi_runs), ""]
@@ -1003,8 +1010,8 @@ def readme_block(compares: dict, fronts: dict, matched: dict, priced: dict,
                        f"{cheaper_or_dearer(e, 'the best fixed-rate plan')}, which then arrives after "
                        f"{f(est([r['duration_s'] for r in ok_runs(data, 'best_fixed_rate')]).mean)} s.")
     if energy_bullets:   # docs/results.md, "energy_nmpc"
-        bullets.append("Beyond the paper, `energy_nmpc` (opt-in): " + " ".join(
-            b[0].upper() + b[1:] for b in energy_bullets))
+        bullets.append("Beyond the paper, `energy_nmpc` (opt-in; docs/results.md): "
+                       + " ".join(energy_bullets))
     lines += [f"- {b}" for b in bullets] + ["", RESULTS_END]
     return "\n".join(lines)
 

@@ -71,6 +71,9 @@ if [ "$wide" = 1 ]; then
         $cosim compare scenarios/$key.toml --seeds $compare --matched \
             --methods proposed best_fixed_rate energy_nmpc --out "$root/energy-matched-$key"
     done
+    # The paper's behaviour at low and high psi, on energy_nmpc's traces.
+    $cosim sweep scenarios/scenario2.toml --grid buffer.psi_Mbps=100,1000 --methods energy_nmpc \
+        --seeds $psi --out "$root/energy-psi-scenario2"
     # The same on the random family, one scenario (and its seed k) at a time: the matched
     # runs need one scenario file each.
     mkdir -p "$root/energy-matched-random"
