@@ -893,8 +893,9 @@ def build(root: Path) -> tuple[str, str]:
                 fixed = m["methods"].get("best_fixed_rate", {}).get("energy_at_delivery_J", {})
                 if ref.get("n") and own.get("n"):
                     gap = 100.0 * (own["mean"] / ref["mean"] - 1.0)
-                    body += ["", f"- Against the issue's targets: energy_nmpc is {f(gap)} % above the "
-                             f"clairvoyant reference at matched arrival and delivery (target: within 3 %), "
+                    body += ["", f"- Against the issue's targets: energy_nmpc is {f(gap, 3)} % above the "
+                             f"clairvoyant reference at matched arrival and delivery (target: within 3 %: "
+                             f"{'met' if gap <= 3.0 else 'not met'}), "
                              f"and {'below' if own['mean'] < fixed.get('mean', math.inf) else 'above'} the "
                              f"best fixed-rate plan arriving no later ({f(own['mean'])} against "
                              f"{f(fixed.get('mean', math.nan))} J; target: below)."]
