@@ -167,18 +167,17 @@ def standard_library_problem(target: str) -> str | None:
     return None
 
 
-@functools.cache
-def methods() -> dict[str, MethodInfo]:
-    """Every registered method by name: the built-ins, then the entry points' (sorted by
-    name). An entry point that reuses a built-in's name or is not a valid name is listed
-    under an error, and the built-in stays."""
-    out = {m.name: m for m in BUILT_INS}
-    for ep, package, version in entry_points(ENTRY_POINT_GROUP):
-        info = _plugin_info(ep.name, ep.value, "entry point", package, version)
+def add_entry_points(out: dict, group: str, plugin_info, built_in_names) -> dict:
+    """``out`` (the built-ins by name) with the entry points of ``group``, each made into
+    an info by ``plugin_info(name, target, source, package, version)``. One that reuses a
+    built-in's name, comes twice or is not a valid name is listed under "NAME (package)"
+    with its error, and the first stays."""
+    for ep, package, version in entry_points(group):
+        info = plugin_info(ep.name, ep.value, "entry point", package, version)
         if ep.name in out or not NAME_RE.match(ep.name):
-            why = ("a built-in method's name" if ep.name in BUILT_IN_NAMES
+            why = ("a built-in's name" if ep.name in built_in_names
                    else "registered twice" if ep.name in out
-                   else f"not a method name ({NAME_RE.pattern})")
+                   else f"not a plugin name ({NAME_RE.pattern})")
             key = f"{ep.name} ({package})"
             out[key] = replace(info, name=key, error=f"entry point {ep.name!r}: {why}")
             continue
@@ -188,24 +187,38 @@ def methods() -> dict[str, MethodInfo]:
     return out
 
 
-def method(name: str) -> MethodInfo:
-    """The method of a planner.method value: a registered name, or 'package.module:Class'."""
-    known = methods()
-    if name in known and not known[name].error:
-        return known[name]
+def resolve(name: str, known: dict, plugin_info, error, what: str):
+    """The info of ``name``: a registered one (``known``), or for 'package.module:Class' the
+    class's (``plugin_info``); ``error(name, problem)`` otherwise, naming the usable ones."""
     if name in known:
-        raise UnknownMethod(name, known[name].error)
+        if known[name].error:
+            raise error(name, known[name].error)
+        return known[name]
     if len(name) <= 200 and TARGET_RE.match(name):
-        top = name.partition(":")[0].split(".")[0]
         refused = standard_library_problem(name)
         if refused:
-            raise UnknownMethod(name, refused)
-        info = _plugin_info(name, name, "scenario", top, _version_of(top))
+            raise error(name, refused)
+        top = name.partition(":")[0].split(".")[0]
+        info = plugin_info(name, name, "scenario", top, _version_of(top))
         if info.error:
-            raise UnknownMethod(name, info.error)
+            raise error(name, info.error)
         return info
-    raise UnknownMethod(name, "must be one of " + ", ".join(map(repr, usable()))
-                        + " (the registered methods: cosim methods) or 'package.module:Class'")
+    usable_names = [n for n, info in known.items() if not info.error]
+    raise error(name, "must be one of " + ", ".join(map(repr, usable_names))
+                + f" (the registered {what}: cosim methods) or 'package.module:Class'")
+
+
+@functools.cache
+def methods() -> dict[str, MethodInfo]:
+    """Every registered method by name: the built-ins, then the entry points' (sorted by
+    name)."""
+    return add_entry_points({m.name: m for m in BUILT_INS}, ENTRY_POINT_GROUP, _plugin_info,
+                            BUILT_IN_NAMES)
+
+
+def method(name: str) -> MethodInfo:
+    """The method of a planner.method value: a registered name, or 'package.module:Class'."""
+    return resolve(name, methods(), _plugin_info, UnknownMethod, "methods")
 
 
 def usable() -> list[str]:

@@ -101,7 +101,7 @@ def test_a_broken_plugin_is_listed_with_its_error_and_cannot_run(tmp_path):
     listed = {m["name"]: m for m in json.loads(_cosim("methods", "--json", env=env, timeout=60).stdout)["methods"]}
     assert "cannot import not_installed_module" in listed["broken"]["error"]
     assert listed["proposed"]["source"] == "built-in"          # a plugin cannot replace a built-in
-    assert "a built-in method's name" in listed["proposed (broken-plugin)"]["error"]
+    assert "a built-in's name" in listed["proposed (broken-plugin)"]["error"]
     proc = _cosim("run", SCENARIOS / "scenario1.toml", "--method", "broken",
                   "--out", tmp_path / "r", env=env, timeout=60)
     assert proc.returncode == 2 and "cannot import not_installed_module" in proc.stderr

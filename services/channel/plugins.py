@@ -86,37 +86,14 @@ def _plugin_info(name: str, target: str, source: str, package: str, version: str
 @functools.cache
 def channels() -> dict[str, ChannelInfo]:
     """Every registered channel model by name: the built-ins, then the entry points'."""
-    out = {c.name: c for c in BUILT_INS}
-    for ep, package, version in methods.entry_points(ENTRY_POINT_GROUP):
-        info = _plugin_info(ep.name, ep.value, "entry point", package, version)
-        if ep.name in out or not methods.NAME_RE.match(ep.name):
-            key = f"{ep.name} ({package})"
-            out[key] = replace(info, name=key, error=f"entry point {ep.name!r}: a built-in's "
-                               "name, registered twice, or not a name")
-            continue
-        out[ep.name] = info
-    return out
+    return methods.add_entry_points({c.name: c for c in BUILT_INS}, ENTRY_POINT_GROUP,
+                                    _plugin_info, [c.name for c in BUILT_INS])
 
 
 def channel(name: str) -> ChannelInfo:
-    known = channels()
-    if name in known and not known[name].error:
-        return known[name]
-    if name in known:
-        raise UnknownChannel(name, known[name].error)
-    if len(name) <= 200 and methods.TARGET_RE.match(name):
-        refused = methods.standard_library_problem(name)
-        if refused:
-            raise UnknownChannel(name, refused)
-        top = name.partition(":")[0].split(".")[0]
-        info = _plugin_info(name, name, "scenario", top, "")
-        if info.error:
-            raise UnknownChannel(name, info.error)
-        return info
-    usable = [n for n, c in known.items() if not c.error]
-    raise UnknownChannel(name, "must be one of " + ", ".join(map(repr, usable))
-                         + " (the registered channel models: cosim methods) or "
-                         "'package.module:Class'")
+    """The channel model of a channel.kind value: a registered name, or
+    'package.module:Class'."""
+    return methods.resolve(name, channels(), _plugin_info, UnknownChannel, "channel models")
 
 
 def problem(name: str) -> str | None:
