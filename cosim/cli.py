@@ -425,10 +425,13 @@ def _run_front(args, seeds, out: Path, overrides, results, name: str) -> dict | 
 def cmd_methods(args) -> int:
     """`cosim methods`: what planner.method / --methods accept, and where each comes from."""
     from services.channel import plugins as channel_plugins
+    from services.world import motion as obstacle_motions
     registered, channels = methods.methods(), channel_plugins.channels()
+    motions = obstacle_motions.motions()
     if args.json:
         print(json.dumps({"methods": [m.as_dict() for m in registered.values()],
-                          "channels": [c.as_dict() for c in channels.values()]}, indent=2))
+                          "channels": [c.as_dict() for c in channels.values()],
+                          "obstacle_motions": [m.as_dict() for m in motions.values()]}, indent=2))
         return EXIT_OK
     width = max(len(n) for n in registered)
     for name, m in registered.items():
@@ -445,9 +448,16 @@ def cmd_methods(args) -> int:
         print(f"{name:{width}s}  {c.description}{model}  [{where}]")
         if c.error:
             print(f"{'':{width}s}  cannot be used: {c.error}")
-    print(f"\nplugins: entry points of the groups {methods.ENTRY_POINT_GROUP!r} and "
-          f"{channel_plugins.ENTRY_POINT_GROUP!r}, or planner.method / channel.kind = "
-          "'package.module:Class' (docs/extending.md)")
+    print("\nobstacle motions (obstacle_motion):")
+    for name, m in motions.items():
+        where = "built-in" if m.source == "built-in" else f"{m.source} {m.package} {m.version}".rstrip()
+        print(f"{name:{width}s}  {m.description}  [{where}]")
+        if m.error:
+            print(f"{'':{width}s}  cannot be used: {m.error}")
+    print(f"\nplugins: entry points of the groups {methods.ENTRY_POINT_GROUP!r}, "
+          f"{channel_plugins.ENTRY_POINT_GROUP!r} and {obstacle_motions.ENTRY_POINT_GROUP!r}, or "
+          "planner.method / channel.kind / obstacle_motion = 'package.module:Class' "
+          "(docs/extending.md)")
     return EXIT_OK
 
 
@@ -718,9 +728,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     mt = sub.add_parser("methods", help="the planner methods: built-in and plugins, with their roles",
                         description="List every planner method that planner.method and --methods "
-                                    "accept, and every channel model of channel.kind: the built-in "
-                                    "ones and those of installed plugins (entry points of the groups "
-                                    f"{methods.ENTRY_POINT_GROUP!r} and 'mmwave_cosim.channels'), "
+                                    "accept, every channel model of channel.kind and every obstacle "
+                                    "motion of obstacle_motion: the built-in ones and those of "
+                                    "installed plugins (entry points of the groups "
+                                    f"{methods.ENTRY_POINT_GROUP!r}, 'mmwave_cosim.channels' and "
+                                    "'mmwave_cosim.motions'), "
                                     "with role, label, description and where each comes from. A "
                                     "default compare runs the roles proposed, baseline and reference.")
     mt.add_argument("--json", action="store_true", help="as JSON (one object per method)")

@@ -46,6 +46,7 @@ import numpy as np
 from orchestrator.floor import best_cnr_linear, energy_floor
 from services import methods
 from services.channel import plugins as channel_plugins
+from services.world import motion as obstacle_motions
 from services import protocol as p
 from services.channel.model import cnr_dB, path_gain_dB, required_power_W
 from services.settings import Scenario
@@ -235,6 +236,7 @@ class SummaryBuilder:
             # The built-in planners predict with the paper's expected channel whatever the
             # channel is: whether that is this channel's model (services/channel/plugins.py).
             "channel_source": channel_plugins.record(ch.kind),
+            "obstacle_motion_source": obstacle_motions.record(sc.obstacle_motion),
             "seed": sc.seed,
             "power_policy": ch.power_policy,
             "safety_enabled": sc.safety.enabled,

@@ -24,6 +24,7 @@ from typing import Any
 
 from services import methods, protocol
 from services.channel import plugins as channel_plugins
+from services.world import motion as obstacle_motions
 
 #: Every position in a scenario (start, goal, workspace, base station, obstacles) lies
 #: within +-SITE_LIMIT_M: a 28 GHz small cell spans metres to hundreds of metres, and this
@@ -457,6 +458,11 @@ class Scenario:
     max_duration_s: float = _f(60.0, "the run stops here if the goal is not reached",
                                lo=0.001, hi=1e5)
     seed: int = _f(1, "seed of every random stream (obstacle noise, fading)", lo=0, hi=SEED_MAX)
+    obstacle_motion: str = _f("random_walk", "how the obstacles move: 'random_walk' (nominal "
+                                             "velocity plus a seeded random walk, the paper's), "
+                                             "a plugin's (an entry point's name, `cosim methods`) "
+                                             "or 'package.module:Class' (docs/extending.md)",
+                              check=lambda name: obstacle_motions.problem(name))
     workspace: tuple[float, float, float, float] = _f(
         (0.0, 10.0, 0.0, 10.0), "[x_min, x_max, y_min, y_max] of the area the robot must stay in",
         length=4, lo=-SITE_LIMIT_M, hi=SITE_LIMIT_M)

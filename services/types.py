@@ -119,3 +119,18 @@ class Planner(Protocol):
     """
 
     def make_step(self, obs: Observation) -> PlannerOutput: ...
+
+
+class ObstacleMotion(Protocol):
+    """How the obstacles move (services/world/motion.py registers them by name).
+
+    Built once per run as ``ObstacleMotion(scenario)``; the world asks ``start()`` for the
+    obstacles at step 0 and ``advance(obstacles, next_step)`` for them one dt later, every
+    step in order. Each obstacle keeps its ``id``; its velocity is what the planners and the
+    safety filter are told (they hold it constant over their horizons).
+    """
+
+    def start(self) -> tuple[Obstacle, ...]: ...
+
+    def advance(self, obstacles: tuple[Obstacle, ...], next_step: int) -> tuple[Obstacle, ...]: ...
+

@@ -216,3 +216,28 @@ def test_a_channel_model_plugin_is_chosen_by_the_scenario_and_recorded(tmp_path,
     proc = _cosim("run", SCENARIOS / "scenario2.toml", "--set", "channel.kind=no_such_channel",
                   "--out", tmp_path / "x", env=env, timeout=60)
     assert proc.returncode == 2 and "'gilbert_elliott'" in proc.stderr
+
+
+def test_an_obstacle_motion_plugin_moves_the_people_and_the_run_records_it(tmp_path, monkeypatch):
+    """obstacle_motion = 'package.module:Class': a motion in which nobody moves; the world
+    applies it, the clairvoyant reference's trajectories follow it, and the summary says
+    where it came from."""
+    (tmp_path / "still_people.py").write_text(
+        "from services.world.motion import RandomWalkMotion\n\n\n"
+        "class StandStill(RandomWalkMotion):\n"
+        "    \"\"\"nobody moves\"\"\"\n\n"
+        "    def advance(self, obstacles, next_step):\n"
+        "        return obstacles\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from services.planner.offline import obstacle_trajectories
+    target = "still_people:StandStill"
+    sc, _ = load_scenario(SCENARIOS / "scenario2.toml", [("obstacle_motion", target), ("seed", 1),
+                                                        ("max_duration_s", 2.0)])
+    run = run_inprocess(sc)
+    states = [m for topic, m in run.messages if topic == "world/state"]
+    assert len(states) > 10 and all(s["obstacles"] == states[0]["obstacles"] for s in states)
+    assert all(traj == obstacle_trajectories(sc, 0)[0] for traj in obstacle_trajectories(sc, 5))
+    assert run.summary["obstacle_motion_source"]["source"] == "scenario"
+    assert run.summary["obstacle_motion_source"]["description"] == "nobody moves"
+    with pytest.raises(ScenarioError, match="'random_walk'"):
+        load_scenario(SCENARIOS / "scenario2.toml", [("obstacle_motion", "no_such_motion")])

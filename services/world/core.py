@@ -6,7 +6,8 @@ Equations, in the paper's symbols (dt = Delta t):
     y_{k+1}     = y_k + v_k sin(theta_k) dt
     theta_{k+1} = theta_k + omega_k dt
     L_{k+1}     = min(L_k + (psi - R_k) dt, L_max),   lost += max(L_k + (psi - R_k) dt - L_max, 0)
-    p^o_{k+1}   = p^o_k + v^o dt + w_k,   w_k ~ N(0, sigma_o^2 I)   (seeded, per obstacle)
+    p^o_{k+1}   = p^o_k + v^o dt + w_k,   w_k ~ N(0, sigma_o^2 I)   (seeded, per obstacle;
+                  services/world/motion.py, or a plugin's obstacle_motion)
 
 R_k here is the rate actually sent (channel/tx), which the channel already bounded by
 what the buffer holds, so L never goes below 0 (a tiny negative from rounding is clamped).
@@ -19,9 +20,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from services import streams
 from services.settings import Scenario
 from services.types import Command, Obstacle, Pose
+from services.world import motion
 
 
 @dataclass(frozen=True)
@@ -39,14 +40,14 @@ class WorldState:
 class WorldCore:
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
+        # How the obstacles move (services/world/motion.py: the paper's random walk, or a
+        # plugin's).
+        self.motion = motion.motion(scenario.obstacle_motion).create(scenario)
 
     def initial_state(self) -> WorldState:
         sc = self.scenario
         x, y, theta = sc.robot.start
-        obstacles = tuple(
-            Obstacle(id=i, x_m=o.position[0], y_m=o.position[1], vx_mps=o.velocity[0],
-                     vy_mps=o.velocity[1], radius_m=o.radius_m)
-            for i, o in enumerate(sc.obstacles))
+        obstacles = self.motion.start()
         # docs/model.md: start with the previous rate equal to psi (a 0 start overfills the
         # buffer by itself at psi = 1000 Mbps under the 1 Gb/s^2 rate limit).
         last = Command(v_mps=0.0, omega_radps=0.0, rate_Mbps=sc.buffer.psi_Mbps)
@@ -101,13 +102,4 @@ class WorldCore:
             step=next_step, t_s=next_step * dt, pose=pose, buffer_Mb=buffer,
             lost_Mb=state.lost_Mb + lost, sent_Mb=state.sent_Mb + rate_sent_Mbps * dt,
             last_command=command,
-            obstacles=tuple(self._move(o, next_step) for o in state.obstacles))
-
-    def _move(self, o: Obstacle, next_step: int) -> Obstacle:
-        sc = self.scenario
-        std = sc.obstacles[o.id].noise_std_m
-        nx, ny = (streams.stream(sc.seed, next_step, streams.OBSTACLE_NOISE, o.id).normal(0.0, std, 2)
-                  if std > 0.0 else (0.0, 0.0))
-        return Obstacle(id=o.id, x_m=o.x_m + o.vx_mps * sc.dt_s + float(nx),
-                        y_m=o.y_m + o.vy_mps * sc.dt_s + float(ny),
-                        vx_mps=o.vx_mps, vy_mps=o.vy_mps, radius_m=o.radius_m)
+            obstacles=self.motion.advance(state.obstacles, next_step))
