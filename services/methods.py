@@ -27,6 +27,7 @@ An unknown name is an error that lists the known ones, never a silent fallback.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import importlib
@@ -50,42 +51,71 @@ TARGET_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Z
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,39}$")
 
 
-class UnknownMethod(ValueError):
+class UnknownPlugin(ValueError):
+    """A name that is not a usable method, channel model or obstacle motion."""
+    what = "plugin"
+
     def __init__(self, name: str, problem: str):
         self.name, self.problem = name, problem
-        super().__init__(f"planner method {name!r}: {problem}")
+        super().__init__(f"{self.what} {name!r}: {problem}")
 
 
-@dataclass(frozen=True)
-class MethodInfo:
+class UnknownMethod(UnknownPlugin):
+    what = "planner method"
+
+
+@dataclass(frozen=True, kw_only=True)
+class PluginInfo:
+    """What a registry knows of one entry (methods here; channel models in
+    services/channel/plugins.py; obstacle motions in services/world/motion.py)."""
     name: str
-    target: str              # "package.module:Class" of its planner
-    label: str
-    colour: str
-    role: str
-    description: str
-    needs_targets: bool = False
+    target: str               # "package.module:Class"
+    description: str = ""
     source: str = "built-in"  # built-in | entry point | scenario
     package: str = "mmwave-cosim"
     version: str = ""
     error: str = ""           # why a registered plugin cannot be loaded ("" = it can)
+    unknown = UnknownPlugin   # the error of this kind of entry
 
     def load(self) -> type:
         module, _, cls = self.target.partition(":")
         return getattr(importlib.import_module(module), cls)
 
     def create(self, scenario):
-        """The planner of this method for one run."""
+        """The entry's object for one run."""
         if self.error:
-            raise UnknownMethod(self.name, self.error)
+            raise self.unknown(self.name, self.error)
         return self.load()(scenario)
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "label": self.label, "role": self.role,
-                "colour": self.colour, "needs_targets": self.needs_targets,
-                "description": self.description, "target": self.target,
-                "source": self.source, "package": self.package, "version": self.version,
-                **({"error": self.error} if self.error else {})}
+        out = dataclasses.asdict(self)
+        if not self.error:
+            del out["error"]
+        return out
+
+
+def load_checked(info: PluginInfo, required: tuple[str, ...]) -> tuple[PluginInfo, type | None]:
+    """``info`` and its class, imported now; or ``info`` with the reason it cannot be used
+    (an import that fails, a method of ``required`` missing) and None. A broken plugin is
+    listed with its error, not fatal. The description defaults to the docstring's first line."""
+    try:
+        cls = info.load()
+    except Exception as exc:  # noqa: BLE001 - anything a plugin's import raises
+        return replace(info, error=f"cannot import {info.target}: {type(exc).__name__}: {exc}"[:300]), None
+    missing = [m for m in required if not callable(getattr(cls, m, None))]
+    if missing:
+        return replace(info, error=f"{info.target} has no {' and '.join(f'{m}()' for m in missing)} method"), None
+    doc = (cls.__doc__ or "").strip().splitlines()
+    return replace(info, description=str(getattr(cls, "description", doc[0] if doc else ""))[:200]), cls
+
+
+@dataclass(frozen=True, kw_only=True)
+class MethodInfo(PluginInfo):
+    label: str
+    colour: str
+    role: str
+    needs_targets: bool = False
+    unknown = UnknownMethod
 
 
 def _version_of(package: str) -> str:
@@ -129,21 +159,16 @@ BUILT_IN_NAMES = tuple(m.name for m in BUILT_INS)
 def _plugin_info(name: str, target: str, source: str, package: str, version: str) -> MethodInfo:
     """A plugin's entry, its metadata read off its class (imported now)."""
     colour = PLUGIN_COLOURS[int(hashlib.sha256(name.encode()).hexdigest(), 16) % len(PLUGIN_COLOURS)]
-    info = MethodInfo(name=name, target=target, label=name, colour=colour, role="candidate",
-                      description="", source=source, package=package, version=version)
-    try:
-        cls = info.load()
-    except Exception as exc:   # a broken plugin is listed with its error, not fatal
-        return replace(info, error=f"cannot import {target}: {type(exc).__name__}: {exc}"[:300])
-    if not callable(getattr(cls, "make_step", None)):
-        return replace(info, error=f"{target} has no make_step(obs) method")
+    info, cls = load_checked(MethodInfo(name=name, target=target, label=name, colour=colour,
+                                        role="candidate", source=source, package=package,
+                                        version=version), ("make_step",))
+    if cls is None:
+        return info
     role = getattr(cls, "role", "candidate")
     if role not in ROLES:
         return replace(info, error=f"{target}.role = {role!r}: one of {', '.join(ROLES)}")
-    doc = (cls.__doc__ or "").strip().splitlines()
     return replace(info, label=str(getattr(cls, "label", name))[:60],
-                   colour=str(getattr(cls, "colour", colour)), role=role,
-                   description=str(getattr(cls, "description", doc[0] if doc else ""))[:200])
+                   colour=str(getattr(cls, "colour", colour)), role=role)
 
 
 def entry_points(group: str) -> list[tuple[importlib.metadata.EntryPoint, str, str]]:

@@ -21,7 +21,6 @@ the channel they ran in.
 from __future__ import annotations
 
 import functools
-import importlib
 from dataclasses import dataclass, replace
 
 from services import methods
@@ -29,58 +28,31 @@ from services import methods
 ENTRY_POINT_GROUP = "mmwave_cosim.channels"
 
 
-class UnknownChannel(ValueError):
-    def __init__(self, name: str, problem: str):
-        self.name, self.problem = name, problem
-        super().__init__(f"channel kind {name!r}: {problem}")
+class UnknownChannel(methods.UnknownPlugin):
+    what = "channel kind"
 
 
-@dataclass(frozen=True)
-class ChannelInfo:
-    name: str
-    target: str
-    description: str
-    paper_prediction: bool
-    source: str = "built-in"
-    package: str = "mmwave-cosim"
-    version: str = ""
-    error: str = ""
-
-    def create(self, scenario):
-        if self.error:
-            raise UnknownChannel(self.name, self.error)
-        module, _, cls = self.target.partition(":")
-        return getattr(importlib.import_module(module), cls)(scenario)
-
-    def as_dict(self) -> dict:
-        return {"name": self.name, "target": self.target, "description": self.description,
-                "paper_prediction": self.paper_prediction, "source": self.source,
-                "package": self.package, "version": self.version,
-                **({"error": self.error} if self.error else {})}
+@dataclass(frozen=True, kw_only=True)
+class ChannelInfo(methods.PluginInfo):
+    paper_prediction: bool = False
+    unknown = UnknownChannel
 
 
 BUILT_INS = (
-    ChannelInfo("model", "services.channel.model:ChannelModel",
-                "the paper's: slope-intercept path loss, LOS/NLOS by the obstacles' discs, "
-                "seeded Rician fading", paper_prediction=True),
-    ChannelInfo("trace", "services.channel.trace:TraceChannel",
-                "a measured channel replayed from channel.trace (docs/traces.md)",
-                paper_prediction=False),
+    ChannelInfo(name="model", target="services.channel.model:ChannelModel",
+                description="the paper's: slope-intercept path loss, LOS/NLOS by the "
+                            "obstacles' discs, seeded Rician fading", paper_prediction=True),
+    ChannelInfo(name="trace", target="services.channel.trace:TraceChannel",
+                description="a measured channel replayed from channel.trace (docs/traces.md)"),
 )
 
 
 def _plugin_info(name: str, target: str, source: str, package: str, version: str) -> ChannelInfo:
-    info = ChannelInfo(name, target, "", False, source, package, version)
-    module, _, cls_name = target.partition(":")
-    try:
-        cls = getattr(importlib.import_module(module), cls_name)
-    except Exception as exc:   # a broken plugin is listed with its error, not fatal
-        return replace(info, error=f"cannot import {target}: {type(exc).__name__}: {exc}"[:300])
-    if not (callable(getattr(cls, "link", None)) and callable(getattr(cls, "transmit", None))):
-        return replace(info, error=f"{target} has no link() and transmit() methods")
-    doc = (cls.__doc__ or "").strip().splitlines()
-    return replace(info, description=str(getattr(cls, "description", doc[0] if doc else ""))[:200],
-                   paper_prediction=bool(getattr(cls, "paper_prediction", False)))
+    info, cls = methods.load_checked(ChannelInfo(name=name, target=target, source=source,
+                                                 package=package, version=version),
+                                     ("link", "transmit"))
+    return info if cls is None else replace(
+        info, paper_prediction=bool(getattr(cls, "paper_prediction", False)))
 
 
 @functools.cache

@@ -19,8 +19,7 @@ time.
 from __future__ import annotations
 
 import functools
-import importlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from services import methods, streams
 from services.types import Obstacle
@@ -55,49 +54,24 @@ class RandomWalkMotion:
                         vx_mps=o.vx_mps, vy_mps=o.vy_mps, radius_m=o.radius_m)
 
 
-class UnknownMotion(ValueError):
-    def __init__(self, name: str, problem: str):
-        self.name, self.problem = name, problem
-        super().__init__(f"obstacle motion {name!r}: {problem}")
+class UnknownMotion(methods.UnknownPlugin):
+    what = "obstacle motion"
 
 
-@dataclass(frozen=True)
-class MotionInfo:
-    name: str
-    target: str
-    description: str
-    source: str = "built-in"
-    package: str = "mmwave-cosim"
-    version: str = ""
-    error: str = ""
-
-    def create(self, scenario):
-        if self.error:
-            raise UnknownMotion(self.name, self.error)
-        module, _, cls = self.target.partition(":")
-        return getattr(importlib.import_module(module), cls)(scenario)
-
-    def as_dict(self) -> dict:
-        return {"name": self.name, "target": self.target, "description": self.description,
-                "source": self.source, "package": self.package, "version": self.version,
-                **({"error": self.error} if self.error else {})}
+@dataclass(frozen=True, kw_only=True)
+class MotionInfo(methods.PluginInfo):
+    unknown = UnknownMotion
 
 
-BUILT_INS = (MotionInfo("random_walk", "services.world.motion:RandomWalkMotion",
-                        "constant nominal velocity plus a seeded Gaussian random walk (the paper's)"),)
+BUILT_INS = (MotionInfo(name="random_walk", target="services.world.motion:RandomWalkMotion",
+                        description="constant nominal velocity plus a seeded Gaussian random "
+                                    "walk (the paper's)"),)
 
 
 def _plugin_info(name: str, target: str, source: str, package: str, version: str) -> MotionInfo:
-    info = MotionInfo(name, target, "", source, package, version)
-    module, _, cls_name = target.partition(":")
-    try:
-        cls = getattr(importlib.import_module(module), cls_name)
-    except Exception as exc:   # a broken plugin is listed with its error, not fatal
-        return replace(info, error=f"cannot import {target}: {type(exc).__name__}: {exc}"[:300])
-    if not (callable(getattr(cls, "start", None)) and callable(getattr(cls, "advance", None))):
-        return replace(info, error=f"{target} has no start() and advance() methods")
-    doc = (cls.__doc__ or "").strip().splitlines()
-    return replace(info, description=str(getattr(cls, "description", doc[0] if doc else ""))[:200])
+    return methods.load_checked(MotionInfo(name=name, target=target, source=source,
+                                           package=package, version=version),
+                                ("start", "advance"))[0]
 
 
 @functools.cache
