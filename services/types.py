@@ -1,5 +1,6 @@
 """Plain value types shared by the pure cores (no Zenoh, no msgpack here), and the
-interface a planner method implements (``Planner``).
+interfaces a plugin implements: a planner method (``Planner``), a channel model
+(``ChannelModel``) and an obstacle motion (``ObstacleMotion``).
 
 The wire protocol (services/protocol.py) converts between these and messages; the cores
 only ever see these.
@@ -119,6 +120,25 @@ class Planner(Protocol):
     """
 
     def make_step(self, obs: Observation) -> PlannerOutput: ...
+
+
+class ChannelModel(Protocol):
+    """A channel model (services/channel/plugins.py registers them; ``channel.kind`` names
+    one).
+
+    Built once per run as ``ChannelModel(scenario)``, then asked every step, in order:
+
+        link(step, pose, obstacles) -> Link          the channel at the robot's true pose
+        transmit(link, rate_cmd_Mbps, buffer_Mb) -> Transmission
+
+    ``transmit`` decides what the radio sends of the commanded rate and at what power
+    (services/channel/model.py: the buffer, the hardware limit and the power policy).
+    Draw randomness from the run's seed (services/streams.py), never from the clock.
+    """
+
+    def link(self, step: int, pose: Pose, obstacles: tuple[Obstacle, ...]) -> Link: ...
+
+    def transmit(self, link: Link, rate_cmd_Mbps: float, buffer_Mb: float) -> Transmission: ...
 
 
 class ObstacleMotion(Protocol):

@@ -6,7 +6,7 @@ A channel model is a class built once per run from the scenario with, per step,
     link(step, pose, obstacles) -> Link                      (the channel at the robot)
     transmit(link, rate_cmd_Mbps, buffer_Mb) -> Transmission (what the radio did)
 
-(services/types.py). Subclassing services.channel.model.ChannelModel keeps the paper's
+(``ChannelModel`` in services/types.py). Subclassing services.channel.model.ChannelModel keeps the paper's
 transmission rule (buffer, hardware limit, power policy) and changes the link only.
 Registered as built-in (``BUILT_INS``), by an entry point of the group
 ``ENTRY_POINT_GROUP`` (name = the kind, value = "package.module:Class"), or named in the
