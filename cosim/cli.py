@@ -422,6 +422,14 @@ def _run_front(args, seeds, out: Path, overrides, results, name: str) -> dict | 
                                       pareto.drain_J_per_Mb(scenario))}
 
 
+def _print_entries(entries: dict, width: int, text, suffix=lambda info: "") -> None:
+    """One line per registry entry (``text(info)``, where it comes from), and its error."""
+    for name, info in entries.items():
+        print(f"{name:{width}s}  {text(info)}  [{info.where()}]{suffix(info)}")
+        if info.error:
+            print(f"{'':{width}s}  cannot be used: {info.error}")
+
+
 def cmd_methods(args) -> int:
     """`cosim methods`: what planner.method / --methods accept, and where each comes from."""
     from services.channel import plugins as channel_plugins
@@ -434,26 +442,14 @@ def cmd_methods(args) -> int:
                           "obstacle_motions": [m.as_dict() for m in motions.values()]}, indent=2))
         return EXIT_OK
     width = max(len(n) for n in registered)
-    for name, m in registered.items():
-        where = ("built-in" if m.source == "built-in"
-                 else f"{m.source} {m.package} {m.version}".rstrip())
-        default = " (default compare)" if name in methods.default_compare() else ""
-        print(f"{name:{width}s}  {m.role:9s}  {m.label}: {m.description}  [{where}]{default}")
-        if m.error:
-            print(f"{'':{width}s}  cannot be used: {m.error}")
+    default = methods.default_compare()
+    _print_entries(registered, width, lambda m: f"{m.role:9s}  {m.label}: {m.description}",
+                   lambda m: " (default compare)" if m.name in default else "")
     print("\nchannel models (channel.kind):")
-    for name, c in channels.items():
-        where = "built-in" if c.source == "built-in" else f"{c.source} {c.package} {c.version}".rstrip()
-        model = "" if c.paper_prediction else " (the planners do not predict with it)"
-        print(f"{name:{width}s}  {c.description}{model}  [{where}]")
-        if c.error:
-            print(f"{'':{width}s}  cannot be used: {c.error}")
+    _print_entries(channels, width, lambda c: c.description + (
+        "" if c.paper_prediction else " (the planners do not predict with it)"))
     print("\nobstacle motions (obstacle_motion):")
-    for name, m in motions.items():
-        where = "built-in" if m.source == "built-in" else f"{m.source} {m.package} {m.version}".rstrip()
-        print(f"{name:{width}s}  {m.description}  [{where}]")
-        if m.error:
-            print(f"{'':{width}s}  cannot be used: {m.error}")
+    _print_entries(motions, width, lambda m: m.description)
     print(f"\nplugins: entry points of the groups {methods.ENTRY_POINT_GROUP!r}, "
           f"{channel_plugins.ENTRY_POINT_GROUP!r} and {obstacle_motions.ENTRY_POINT_GROUP!r}, or "
           "planner.method / channel.kind / obstacle_motion = 'package.module:Class' "

@@ -87,6 +87,11 @@ class PluginInfo:
             raise self.unknown(self.name, self.error)
         return self.load()(scenario)
 
+    def where(self) -> str:
+        """Where it comes from, in a few words ("built-in", "entry point PACKAGE VERSION")."""
+        return ("built-in" if self.source == "built-in"
+                else f"{self.source} {self.package} {self.version}".rstrip())
+
     def as_dict(self) -> dict:
         out = dataclasses.asdict(self)
         if not self.error:
@@ -250,13 +255,18 @@ def usable() -> list[str]:
     return [n for n, m in methods().items() if not m.error]
 
 
-def problem(name: str) -> str | None:
-    """Why ``name`` is not a usable planner.method, or None (the scenario's check)."""
+def problem_of(lookup, name: str) -> str | None:
+    """Why ``lookup(name)`` raises (UnknownPlugin), or None: a scenario key's check."""
     try:
-        method(name)
-    except UnknownMethod as exc:
+        lookup(name)
+    except UnknownPlugin as exc:
         return exc.problem
     return None
+
+
+def problem(name: str) -> str | None:
+    """Why ``name`` is not a usable planner.method, or None (the scenario's check)."""
+    return problem_of(method, name)
 
 
 def record(name: str) -> dict[str, str]:

@@ -70,13 +70,9 @@ def channel(name: str) -> ChannelInfo:
 
 def problem(name: str) -> str | None:
     """Why ``name`` is not a usable channel.kind, or None (the scenario's check)."""
-    try:
-        channel(name)
-    except UnknownChannel as exc:
-        return exc.problem
-    return None
+    return methods.problem_of(channel, name)
 
 
 def record(name: str) -> dict:
     """What a run records of its channel model (summary 'channel_source')."""
-    return {k: v for k, v in channel(name).as_dict().items() if k != "error"}
+    return channel(name).as_dict()   # a usable one has no error

@@ -87,13 +87,9 @@ def motion(name: str) -> MotionInfo:
 
 def problem(name: str) -> str | None:
     """Why ``name`` is not a usable obstacle_motion, or None (the scenario's check)."""
-    try:
-        motion(name)
-    except UnknownMotion as exc:
-        return exc.problem
-    return None
+    return methods.problem_of(motion, name)
 
 
 def record(name: str) -> dict:
     """What a run records of its obstacle motion (summary 'obstacle_motion_source')."""
-    return {k: v for k, v in motion(name).as_dict().items() if k != "error"}
+    return motion(name).as_dict()   # a usable one has no error
